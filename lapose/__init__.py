@@ -1,0 +1,7 @@
+"""LaPose Studio: RGB-only category-level 9DoF object pose (LaPose, ECCV 2024) for video and Blender.
+
+Sub-packages: ``geometry`` and ``categories`` (conventions, numpy only), ``formats`` (file
+formats, numpy only), ``model`` and ``losses`` (torch), ``evaluation`` (metrics),
+``data`` and ``training`` (torch), ``cli`` (the ``lapose`` command).
+"""
+__version__ = "0.1.0"

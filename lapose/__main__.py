@@ -1,0 +1,5 @@
+import sys
+
+from lapose.cli.main import main
+
+sys.exit(main())
