@@ -71,7 +71,7 @@ class PoseInstance:
     ``R`` object→camera (OpenCV frame), ``t_norm``/``s_norm`` scale-free, ``d`` metres;
     the metric translation and size are the derived :attr:`t` and :attr:`size`, so
     ``t = d·t_norm`` and ``size = d·s_norm`` can never drift apart.
-    ``bbox`` is ``[x_min, y_min, x_max, y_max]`` in pixels.  ``uncertainty`` maps a stream
+    ``bbox`` is ``[y1, x1, y2, x2]`` in pixels (project convention, x2/y2 exclusive).  ``uncertainty`` maps a stream
     name ('conv', 'dino') to its mean σ² over the mask, or is None.
     """
 
