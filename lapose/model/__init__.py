@@ -1,0 +1,1 @@
+"""The LaPose network (torch): config, streams, heads, decoding, checkpoints, inference."""

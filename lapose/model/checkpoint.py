@@ -1,0 +1,227 @@
+"""Checkpoint files: one file restores the pose network (and optionally the scale net).
+
+A checkpoint is a ``torch.save`` dict, loaded with ``weights_only=True``:
+
+* ``format`` = ``"lapose-posenet"`` (or ``"lapose-scalenet"`` for a scale net alone),
+  ``format_version``, ``lapose_version``;
+* ``preset``, ``config_json`` (the full :class:`~lapose.model.config.ModelConfig`),
+  ``architecture`` (a hash of the config's architecture and of every parameter name/shape);
+* ``category_mean_sizes`` (6, 3) metres, ``frozen_streams``;
+* ``state_dict`` — every tensor of the network, including a frozen DINOv2 stream;
+* ``scale_net`` — optional ``{"config_json", "state_dict"}``.
+
+Files are written atomically (temp file in the same folder, then ``os.replace``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import torch
+
+from lapose import __version__
+
+from .config import ModelConfig, ScaleNetConfig
+from .network import LaPoseNet
+from .scale_net import ScaleNet
+
+POSE_FORMAT = "lapose-posenet"
+SCALE_FORMAT = "lapose-scalenet"
+FORMAT_VERSION = 1
+
+
+def _arch_hash(state: dict[str, torch.Tensor], config_part: dict) -> str:
+    h = hashlib.sha256(json.dumps(config_part, sort_keys=True).encode())
+    for name in sorted(state):
+        h.update(f"{name}:{tuple(state[name].shape)};".encode())
+    return h.hexdigest()[:16]
+
+
+def architecture_id(model: LaPoseNet) -> str:
+    """Short hash identifying the architecture (config without its preset name + tensor shapes)."""
+    cfg = model.config.to_dict()
+    cfg.pop("preset")
+    cfg.pop("scale_net")
+    return _arch_hash(model.state_dict(), cfg)
+
+
+def _atomic_save(obj: dict, path: str | os.PathLike) -> None:
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _scale_entry(scale_net: ScaleNet) -> dict:
+    from dataclasses import asdict
+
+    return {"config_json": json.dumps(asdict(scale_net.cfg)),
+            "state_dict": {k: v.detach().cpu() for k, v in scale_net.state_dict().items()}}
+
+
+def save_checkpoint(path: str | os.PathLike, model: LaPoseNet, scale_net: ScaleNet | None = None,
+                    extra: dict | None = None) -> None:
+    """Write ``model`` (and optionally ``scale_net``) to ``path`` atomically.
+
+    ``extra`` (JSON-serialisable: e.g. training step, data description) is stored as JSON.
+    """
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    obj = {
+        "format": POSE_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "lapose_version": __version__,
+        "preset": model.config.preset,
+        "config_json": json.dumps(model.config.to_dict()),
+        "architecture": architecture_id(model),
+        "category_mean_sizes": model.mean_sizes.detach().cpu().clone(),
+        "frozen_streams": list(model.frozen_streams),
+        "state_dict": state,
+        "scale_net": _scale_entry(scale_net) if scale_net is not None else None,
+        "extra_json": json.dumps(extra or {}),
+    }
+    _atomic_save(obj, path)
+
+
+def save_scale_checkpoint(path: str | os.PathLike, scale_net: ScaleNet, extra: dict | None = None) -> None:
+    """Write a scale net alone to ``path`` atomically."""
+    obj = {"format": SCALE_FORMAT, "format_version": FORMAT_VERSION, "lapose_version": __version__,
+           **_scale_entry(scale_net), "extra_json": json.dumps(extra or {})}
+    _atomic_save(obj, path)
+
+
+def _read(path: str | os.PathLike) -> dict:
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"cannot read checkpoint {path}: {exc}") from exc
+    if not isinstance(obj, dict) or "format" not in obj:
+        raise ValueError(f"{path} is not a LaPose checkpoint (no 'format' entry); for backbone weights use "
+                         "build_model(..., dino_weights=/conv_weights=)")
+    if obj.get("format_version", 0) > FORMAT_VERSION:
+        raise ValueError(f"{path} has checkpoint format version {obj['format_version']}; this lapose "
+                         f"({__version__}) reads up to {FORMAT_VERSION}")
+    return obj
+
+
+def _state_mismatch(expected: dict, got: dict) -> str:
+    missing = sorted(set(expected) - set(got))
+    unexpected = sorted(set(got) - set(expected))
+    shapes = [f"{k} {tuple(got[k].shape)} vs {tuple(expected[k].shape)}" for k in sorted(set(expected) & set(got))
+              if tuple(got[k].shape) != tuple(expected[k].shape)]
+    parts = []
+    if missing:
+        parts.append(f"missing keys {missing[:6]}{' …' if len(missing) > 6 else ''} ({len(missing)})")
+    if unexpected:
+        parts.append(f"unexpected keys {unexpected[:6]}{' …' if len(unexpected) > 6 else ''} ({len(unexpected)})")
+    if shapes:
+        parts.append(f"shape mismatches {shapes[:4]}{' …' if len(shapes) > 4 else ''} ({len(shapes)})")
+    return "; ".join(parts)
+
+
+@dataclass
+class LoadedCheckpoint:
+    """What :func:`load_checkpoint` returns."""
+
+    model: LaPoseNet
+    scale_net: ScaleNet | None
+    config: ModelConfig
+    lapose_version: str
+    extra: dict = field(default_factory=dict)
+
+
+def _build_scale_net(entry: dict, path: str) -> ScaleNet:
+    cfg = ScaleNetConfig(**json.loads(entry["config_json"]))
+    net = ScaleNet(cfg)
+    problem = _state_mismatch(net.state_dict(), entry["state_dict"])
+    if problem:
+        raise ValueError(f"scale net in {path} does not match its own config ({cfg.arch}): {problem}")
+    net.load_state_dict(entry["state_dict"])
+    return net
+
+
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> LoadedCheckpoint:
+    """Rebuild the network (and scale net, if stored) of a pose checkpoint, in eval mode."""
+    path = os.fspath(path)
+    obj = _read(path)
+    if obj["format"] == SCALE_FORMAT:
+        raise ValueError(f"{path} is a scale-net checkpoint; expected a pose-network checkpoint "
+                         f"(format {POSE_FORMAT!r}); pass it as the scale checkpoint instead")
+    if obj["format"] != POSE_FORMAT:
+        raise ValueError(f"{path} has unknown checkpoint format {obj['format']!r}; expected {POSE_FORMAT!r}")
+    config = ModelConfig.from_dict(json.loads(obj["config_json"]))
+    model = LaPoseNet(config)
+    if "dino" in obj.get("frozen_streams", []) and model.extractor is not None:
+        model.extractor.freeze()
+    problem = _state_mismatch(model.state_dict(), obj["state_dict"])
+    if problem:
+        raise ValueError(f"checkpoint {path} (preset {obj.get('preset')!r}) does not match the architecture "
+                         f"its config describes: {problem}")
+    model.load_state_dict(obj["state_dict"])
+    scale = _build_scale_net(obj["scale_net"], path) if obj.get("scale_net") else None
+    model.to(device).eval()
+    if scale is not None:
+        scale.to(device).eval()
+    return LoadedCheckpoint(model, scale, config, str(obj.get("lapose_version")), json.loads(obj.get("extra_json",
+                                                                                                   "{}")))
+
+
+def load_into(model: LaPoseNet, path: str | os.PathLike) -> None:
+    """Load the weights of checkpoint ``path`` into an existing ``model`` (e.g. to resume training).
+
+    Raises ``ValueError`` when the checkpoint was saved for another architecture, naming both
+    presets and the differing keys.
+    """
+    path = os.fspath(path)
+    obj = _read(path)
+    if obj["format"] != POSE_FORMAT:
+        raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
+    mine = architecture_id(model)
+    if obj.get("architecture") != mine:
+        detail = _state_mismatch(model.state_dict(), obj["state_dict"]) or "same tensors, different config"
+        raise ValueError(f"checkpoint {path} was saved for another architecture (preset {obj.get('preset')!r}, "
+                         f"id {obj.get('architecture')}) than this model (preset {model.config.preset!r}, id {mine}):"
+                         f" {detail}")
+    model.load_state_dict(obj["state_dict"])
+
+
+def load_scale_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> ScaleNet:
+    """A scale net from a scale-net checkpoint or from a pose checkpoint that embeds one."""
+    path = os.fspath(path)
+    obj = _read(path)
+    if obj["format"] == SCALE_FORMAT:
+        net = _build_scale_net(obj, path)
+    elif obj["format"] == POSE_FORMAT and obj.get("scale_net"):
+        net = _build_scale_net(obj["scale_net"], path)
+    else:
+        raise ValueError(f"{path} holds no scale net (format {obj['format']!r})")
+    return net.to(device).eval()
+
+
+def write_random_checkpoint(path: str | os.PathLike, preset_name: str = "tiny", with_scale_net: bool = True,
+                            seed: int = 0) -> str:
+    """Write a randomly initialised pose network (+ scale net) of a preset — for tests and demos.
+
+    Returns ``path``.  The weights are not trained; poses it predicts are meaningless.
+    """
+    from .config import preset
+
+    torch.manual_seed(seed)
+    config = preset(preset_name)
+    model = LaPoseNet(config)
+    scale = ScaleNet(config.scale_net) if with_scale_net else None
+    save_checkpoint(path, model, scale, extra={"note": "random initialisation, untrained", "seed": seed})
+    return os.fspath(path)

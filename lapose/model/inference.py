@@ -1,0 +1,252 @@
+"""Inference API: detections in RGB frames → 9DoF poses (the pipeline's entry point).
+
+>>> est = PoseEstimator.from_checkpoint("model.pt", scale_checkpoint="scale.pt")   # doctest: +SKIP
+>>> poses = est.predict([(rgb, intrinsics, detections)])                          # doctest: +SKIP
+
+All instances of all given frames are cropped (test-time window, ×1.5, nearest warps) and run
+in batches of ``batch_size``.  Frames: OpenCV camera frame, metres, pixel centres at integers.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from lapose import __version__
+from lapose.categories import category, mean_diagonal
+from lapose.data.crop import crop_and_resize, crop_coord_2d, test_crop
+from lapose.geometry import Intrinsics
+
+from .checkpoint import load_checkpoint, load_scale_checkpoint, save_checkpoint, write_random_checkpoint
+from .config import IMAGENET_MEAN, IMAGENET_STD, ModelConfig
+from .decoding import decode_pose, normalise_size
+from .network import LaPoseNet, build_model
+from .scale_net import ScaleNet
+
+__all__ = ["Detection", "PoseResult", "PoseEstimator", "build_model", "save_checkpoint",
+           "write_random_checkpoint", "resolve_device"]
+
+logger = logging.getLogger("lapose.model")
+
+
+@dataclass
+class Detection:
+    """One detected object: 1-based NOCS ``class_id`` (1..6), tight ``bbox`` [y1, x1, y2, x2]
+    int pixels (x2, y2 exclusive), instance ``mask`` (H, W) bool, detector ``score``."""
+
+    class_id: int
+    bbox: np.ndarray
+    mask: np.ndarray
+    score: float
+
+
+@dataclass
+class PoseResult:
+    """9DoF pose of one detection.
+
+    ``R`` (3, 3) egocentric rotation object → camera (OpenCV camera frame); ``t`` (3,) metres;
+    ``size`` (3,) box extents in metres; ``t_norm`` = t/d and ``s_norm`` = size/d (unit diagonal);
+    ``d`` the box diagonal in metres (from the scale net, or the category mean without one);
+    ``uncertainty``: mean predicted σ² (= exp of the log-variance) over the mask, per stream
+    present ("conv", "dino"); empty when the model has no variance head.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    size: np.ndarray
+    t_norm: np.ndarray
+    s_norm: np.ndarray
+    d: float
+    uncertainty: dict[str, float] = field(default_factory=dict)
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``torch.device`` of ``device``; ``ValueError`` if CUDA is asked for but none is visible."""
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(device)!r} requested but no CUDA GPU is visible to torch "
+                         "(use --device cpu)")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {str(device)!r}")
+    return dev
+
+
+def _normalise_rgb(crop: np.ndarray) -> np.ndarray:
+    x = crop.astype(np.float32) / 255.0
+    x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def _file_id(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:12]
+
+
+class PoseEstimator:
+    """Batched LaPose inference on whole frames with detections."""
+
+    def __init__(self, model: LaPoseNet, scale_net: ScaleNet | None = None, device: str | torch.device = "cpu",
+                 batch_size: int = 16, model_id: str = "unsaved", version: str = __version__) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.scale_net = scale_net.to(self.device).eval() if scale_net is not None else None
+        self.batch_size = int(batch_size)
+        self._model_id = model_id
+        self._version = version
+        if self.scale_net is None and model.config.scale_agnostic:
+            warnings.warn("no scale net available: metric t and size use the category mean box diagonal as d "
+                          "(scale-agnostic t_norm, s_norm and R are unaffected)", UserWarning, stacklevel=2)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, scale_checkpoint: str | os.PathLike | None = None,
+                        device: str = "cpu", batch_size: int = 16) -> "PoseEstimator":
+        """Load a pose checkpoint; the scale net comes from ``scale_checkpoint`` or, if absent,
+        from the pose checkpoint itself when it embeds one."""
+        path = os.fspath(path)
+        dev = resolve_device(device)
+        loaded = load_checkpoint(path, device=dev)
+        scale = load_scale_checkpoint(scale_checkpoint, device=dev) if scale_checkpoint is not None \
+            else loaded.scale_net
+        return cls(loaded.model, scale, dev, batch_size, model_id=_file_id(path), version=loaded.lapose_version)
+
+    @property
+    def model_id(self) -> str:
+        """sha256 prefix (12 hex digits) of the checkpoint file ("unsaved" for an in-memory model)."""
+        return self._model_id
+
+    @property
+    def version(self) -> str:
+        """lapose version that wrote the checkpoint."""
+        return self._version
+
+    @property
+    def config(self) -> ModelConfig:
+        return self.model.config
+
+    # -- preparation ----------------------------------------------------------------------
+    def _prepare(self, rgb: np.ndarray, intr: Intrinsics, det: Detection, frame_index: int, det_index: int) -> dict:
+        cfg = self.model.config
+        h, w = rgb.shape[:2]
+        where = f"frame {frame_index}, detection {det_index}"
+        try:
+            cat = category(int(det.class_id))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        mask = np.asarray(det.mask)
+        if mask.shape != (h, w):
+            raise ValueError(f"{where}: mask must have the frame's shape ({h}, {w}), got {mask.shape}")
+        try:
+            crop = test_crop(det.bbox, w, h)
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        item = {
+            "coord2d": np.ascontiguousarray(crop_coord_2d(w, h, crop.center, crop.size, cfg.out_res).transpose(2, 0, 1)),
+            "mask": crop_and_resize(mask.astype(bool), crop.center, crop.size, cfg.out_res)[None].astype(np.float32),
+            "cat_index": cat.index,
+            "crop_center": np.asarray(crop.center, np.float32),
+            "crop_size": np.float32(crop.size),
+            "box_wh": np.asarray(crop.box_wh, np.float32),
+            "K": intr.K.astype(np.float32),
+        }
+        if cfg.uses_conv:
+            item["rgb_conv"] = _normalise_rgb(crop_and_resize(rgb, crop.center, crop.size, cfg.conv.img_size))
+        if cfg.uses_dino:
+            item["rgb_dino"] = _normalise_rgb(crop_and_resize(rgb, crop.center, crop.size, cfg.dino.img_size))
+        if self.scale_net is not None:
+            s = self.scale_net.cfg.img_size
+            item["scale_crop"] = _normalise_rgb(crop_and_resize(rgb, crop.center, crop.size, s))
+            item["scale_full"] = frame_index  # the resized frame is shared; filled per batch
+        return item
+
+    @staticmethod
+    def _check_frame(index: int, frame) -> tuple[np.ndarray, Intrinsics, list[Detection]]:
+        if not isinstance(frame, (tuple, list)) or len(frame) != 3:
+            raise ValueError(f"frame {index}: expected a (rgb, intrinsics, detections) tuple")
+        rgb, intr, dets = frame
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"frame {index}: rgb must be an HxWx3 uint8 array, got {rgb.dtype} {rgb.shape}")
+        if not isinstance(intr, Intrinsics):
+            raise ValueError(f"frame {index}: intrinsics must be lapose.geometry.Intrinsics, got {type(intr).__name__}")
+        if (int(intr.width), int(intr.height)) != (rgb.shape[1], rgb.shape[0]):
+            raise ValueError(f"frame {index}: intrinsics are for {intr.width}x{intr.height} but the image is "
+                             f"{rgb.shape[1]}x{rgb.shape[0]}")
+        return rgb, intr, list(dets)
+
+    # -- prediction -----------------------------------------------------------------------
+    @torch.no_grad()
+    def predict(self, frames: Sequence[tuple[np.ndarray, Intrinsics, list[Detection]]]) -> list[list[PoseResult]]:
+        """Poses of every detection of every frame, in the same nesting and order."""
+        checked = [self._check_frame(i, f) for i, f in enumerate(frames)]
+        items, owners = [], []
+        for fi, (rgb, intr, dets) in enumerate(checked):
+            for di, det in enumerate(dets):
+                items.append(self._prepare(rgb, intr, det, fi, di))
+                owners.append(fi)
+        full_cache: dict[int, np.ndarray] = {}
+        results: list[PoseResult] = []
+        for start in range(0, len(items), self.batch_size):
+            chunk = items[start:start + self.batch_size]
+            if self.scale_net is not None:
+                s = self.scale_net.cfg.img_size
+                for it in chunk:
+                    fi = it["scale_full"]
+                    if fi not in full_cache:
+                        full_cache[fi] = _normalise_rgb(cv2.resize(checked[fi][0], (s, s),
+                                                                   interpolation=cv2.INTER_LINEAR))
+            results.extend(self._run(chunk, full_cache))
+        out: list[list[PoseResult]] = [[] for _ in checked]
+        for fi, res in zip(owners, results):
+            out[fi].append(res)
+        return out
+
+    def _run(self, chunk: list[dict], full_cache: dict[int, np.ndarray]) -> list[PoseResult]:
+        cfg, dev = self.model.config, self.device
+
+        def stack(key: str, dtype=torch.float32) -> torch.Tensor:
+            return torch.as_tensor(np.stack([it[key] for it in chunk]), dtype=dtype, device=dev)
+
+        cat = stack("cat_index", torch.int64)
+        out = self.model(rgb_conv=stack("rgb_conv") if cfg.uses_conv else None,
+                         rgb_dino=stack("rgb_dino") if cfg.uses_dino else None,
+                         coord2d=stack("coord2d"), mask=stack("mask"), cat_index=cat)
+        center, size_px, wh, K = stack("crop_center"), stack("crop_size"), stack("box_wh"), stack("K")
+        R, t_dec = decode_pose(out["rot6d"], out["delta_t"], center, size_px, wh, K, cfg.out_res)
+        if cfg.scale_agnostic:
+            t_norm, s_norm = t_dec, normalise_size(out["size"])
+            if self.scale_net is not None:
+                full = torch.as_tensor(np.stack([full_cache[it["scale_full"]] for it in chunk]), device=dev)
+                d = self.scale_net(stack("scale_crop"), full, cat, wh)
+            else:
+                d = torch.as_tensor([mean_diagonal(int(c) + 1) for c in cat.tolist()], device=dev)
+        else:  # ablation B: the network predicts metric translation and size directly
+            d = out["size"].norm(dim=1)
+            t_norm, s_norm = t_dec / d[:, None], out["size"] / d[:, None]
+        mask = stack("mask")
+        unc: dict[str, np.ndarray] = {}
+        for s in ("conv", "dino"):
+            key = f"log_var_{s}"
+            if key in out:
+                var = out[key].exp()
+                area = mask.sum(dim=(1, 2, 3))
+                masked = (var * mask).sum(dim=(1, 2, 3)) / area.clamp_min(1)
+                unc[s] = torch.where(area > 0, masked, var.mean(dim=(1, 2, 3))).cpu().numpy()
+        R, t_norm, s_norm, d = (x.double().cpu().numpy() for x in (R, t_norm, s_norm, d))
+        results = []
+        for i in range(len(chunk)):
+            results.append(PoseResult(R=R[i], t=t_norm[i] * d[i], size=s_norm[i] * d[i], t_norm=t_norm[i],
+                                      s_norm=s_norm[i], d=float(d[i]),
+                                      uncertainty={k: float(v[i]) for k, v in unc.items()}))
+        return results
