@@ -1,0 +1,120 @@
+"""``lapose run`` (image sequence → per-frame 9DoF poses) and ``lapose train-detector``."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+SAMPLE_HELP = "e.g. `lapose run examples/sample_sequence --out out/sample_run`"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "run", help="estimate the 9DoF pose of every object in every frame of a sequence",
+        description="Headless batch pipeline: frames (folder, video or glob) in; poses.jsonl, BOP/NOCS exports, "
+                    "overlays and a run manifest out, all under --out. " + SAMPLE_HELP)
+    p.add_argument("input", help="folder of frames (PNG/JPEG/EXR/TIFF), a video file, or a quoted glob")
+    p.add_argument("--out", required=True, help="output folder (everything is written under it)")
+    p.add_argument("--ckpt", help="LaPose checkpoint (default: the bundled models/ default)")
+    p.add_argument("--scale-ckpt", help="separate scale-net checkpoint, if the pose checkpoint has none")
+    cam = p.add_argument_group("camera (one of; default: camera.json or scene_camera.json beside the frames)")
+    cam.add_argument("--camera", help="camera.json (K, width, height), BOP camera.json or scene_camera.json")
+    cam.add_argument("--fov", type=float, help="horizontal field of view in degrees, for unknown intrinsics")
+    det = p.add_argument_group("detections (one of; default: the bundled detector)")
+    det.add_argument("--detections", help="COCO instance JSON with masks, or NOCS/DualPoseNet results pkl(s)")
+    det.add_argument("--detector", help="instance-segmentation checkpoint from `lapose train-detector`")
+    det.add_argument("--min-score", type=float, default=None,
+                     help="drop detections below this score (default: 0 for files, 0.5 for the detector)")
+    sc = p.add_argument_group("metric scale and smoothing")
+    sc.add_argument("--object-size", action="append", metavar="CATEGORY[.AXIS]=METRES",
+                    help="known size for every object of a category: box diagonal (mug=0.17) or one extent "
+                         "along an object axis (mug.y=0.095 = 9.5 cm tall); repeatable")
+    sc.add_argument("--track-size", action="append", metavar="TRACK_ID[.AXIS]=METRES",
+                    help="known size of one track (ids from poses.jsonl); repeatable")
+    sc.add_argument("--smooth", type=float, default=0.0, metavar="SIGMA_FRAMES",
+                    help="temporal smoothing width in frames (0 = off); symmetric objects keep free spin")
+    out = p.add_argument_group("outputs")
+    out.add_argument("--no-overlays", action="store_true", help="skip overlay images and video")
+    out.add_argument("--no-video", action="store_true", help="skip the overlay video")
+    out.add_argument("--heatmap", action="store_true", help="also write σ² heat-map overlays (heatmaps/)")
+    out.add_argument("--fps", type=float, help="overlay video frame rate (default: the video's, or 10)")
+    out.add_argument("--bop-scene-id", type=int, default=0, help="scene_id column of the BOP CSV")
+    st = p.add_argument_group("run control")
+    st.add_argument("--resume", action="store_true", help="finish an interrupted run (redoes unfinished and failed frames)")
+    st.add_argument("--overwrite", action="store_true", help="delete this run's previous outputs in --out and start afresh")
+    st.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0 (default cpu)")
+    st.add_argument("--batch-size", type=int, default=16, help="objects per model forward pass")
+    st.add_argument("--chunk-frames", type=int, default=8, help="frames batched together per model call")
+    st.add_argument("--progress", choices=("auto", "bar", "log", "none"), default="auto",
+                    help="progress display (auto: a bar on a terminal, log lines otherwise)")
+    p.set_defaults(func=run_command)
+
+    t = subparsers.add_parser(
+        "train-detector", help="train the built-in instance-segmentation model on generated NOCS-layout data",
+        description="Train a Mask R-CNN (MobileNetV3-Large FPN backbone, from scratch: no downloaded weights) "
+                    "for the six categories on data from `lapose data generate`.")
+    t.add_argument("--data", required=True, help="dataset root in the NOCS layout (*_color.png, *_mask.png, *_meta.txt)")
+    t.add_argument("--out", required=True, help="output folder (detector.pt, training log, evaluation)")
+    t.add_argument("--epochs", type=int, default=10)
+    t.add_argument("--batch-size", type=int, default=4)
+    t.add_argument("--lr", type=float, default=0.01)
+    t.add_argument("--image-size", type=int, default=320, help="shorter image side used for training/inference")
+    t.add_argument("--val-fraction", type=float, default=0.15, help="images held out to measure quality")
+    t.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", default="cpu")
+    t.add_argument("--workers", type=int, default=0, help="data loader worker processes")
+    t.set_defaults(func=train_detector_command)
+
+
+def _setup_logging() -> None:
+    logger = logging.getLogger("lapose")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+
+
+def config_from_args(args: argparse.Namespace):
+    """Build a validated RunConfig from parsed arguments (raises ValueError on bad options)."""
+    from pipeline.run.runner import RunConfig
+    from pipeline.run.scale import parse_object_sizes, parse_track_sizes
+
+    if args.fov is not None and args.camera is not None:
+        raise ValueError("give either --camera or --fov, not both")
+    if args.smooth < 0:
+        raise ValueError(f"--smooth must be >= 0 frames, got {args.smooth}")
+    min_score = args.min_score if args.min_score is not None else (0.0 if args.detections else 0.5)
+    if not 0.0 <= min_score <= 1.0:
+        raise ValueError(f"--min-score must be in [0, 1], got {min_score}")
+    return RunConfig(
+        input=args.input, out=args.out, checkpoint=args.ckpt, scale_checkpoint=args.scale_ckpt,
+        detector=args.detector, detections=args.detections, camera=args.camera, fov=args.fov,
+        object_sizes=parse_object_sizes(args.object_size), track_sizes=parse_track_sizes(args.track_size),
+        smooth_sigma=args.smooth, min_score=min_score, device=args.device, batch_size=args.batch_size,
+        chunk_frames=args.chunk_frames, overlays=not args.no_overlays, video=not args.no_video,
+        heatmap=args.heatmap, fps=args.fps, bop_scene_id=args.bop_scene_id, resume=args.resume,
+        overwrite=args.overwrite, progress=args.progress)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from pipeline.run.runner import run_pipeline
+
+    _setup_logging()
+    cfg = config_from_args(args)
+    summary = run_pipeline(cfg)
+    print(summary.text())
+    return 1 if summary.failed else 0
+
+
+def train_detector_command(args: argparse.Namespace) -> int:
+    from pipeline.detector.train import TrainConfig, train_detector
+
+    _setup_logging()
+    cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                      image_size=args.image_size, val_fraction=args.val_fraction, max_minutes=args.max_minutes,
+                      seed=args.seed, device=args.device, workers=args.workers)
+    report = train_detector(cfg)
+    print(report.text())
+    return 0

@@ -1,0 +1,426 @@
+"""Instance detections (category, 2D box, mask, score) read from a file.
+
+Two formats are accepted by :func:`load_detections`:
+
+* **COCO-style instance JSON**: a dataset dict ``{"images": [...], "annotations": [...],
+  "categories": [...]}`` or a results list ``[{"image_id", "category_id", "segmentation",
+  "score"}, ...]``.  Masks are RLE (compressed string or uncompressed counts, column-major
+  as in pycocotools) or polygons.  Categories are mapped by name onto the six NOCS
+  categories (others are skipped and counted); without a ``categories`` table the
+  ``category_id`` must be the NOCS class id 1..6.  Annotations reach frames through the
+  image ``file_name`` (matched by file name or stem); in a results list without ``images``
+  the ``image_id`` is the frame's number (``000012.png`` → 12) or else its 0-based index.
+* **NOCS / DualPoseNet results pkl** (``../shared/docs/lapose_reference.md`` §6.1): one
+  ``results_*.pkl`` per image with ``pred_class_ids`` (N,) 1..6, ``pred_bboxes`` (N, 4)
+  y1, x1, y2, x2, ``pred_scores`` (N,), ``pred_masks`` (H, W, N) and ``image_path``; a folder
+  of them, a single one, or one pkl holding a list of such dicts.  Files reach frames by
+  the last component of ``image_path`` (``…/scene_1/0000`` ↔ ``0000_color.png``).  The
+  ``gt_*`` fields are kept so that the NOCS export can be evaluated.
+
+Everything is validated when the file is loaded, so a malformed file stops the run
+before any work starts.  Masks are decoded again per frame, to keep memory flat.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from lapose.categories import CATEGORIES
+from lapose.geometry import mask_to_bbox
+
+from .inputs import FrameRef, natural_key
+
+
+@dataclass
+class InstanceDetection:
+    """One detected instance in one frame.
+
+    ``class_id`` is the 1-based NOCS class id, ``bbox`` = [y1, x1, y2, x2] int pixels with
+    x2/y2 exclusive, ``mask`` an (H, W) bool array of the frame's size, ``score`` in [0, 1].
+    """
+
+    class_id: int
+    bbox: np.ndarray
+    mask: np.ndarray
+    score: float
+
+
+class DetectionsFormatError(ValueError):
+    """The detections file is malformed; the message names the file and the problem."""
+
+
+# ---------------------------------------------------------------------------- COCO RLE
+def rle_decode(rle: dict) -> np.ndarray:
+    """Decode a COCO RLE ``{"size": [h, w], "counts": str | list}`` into an (h, w) bool mask."""
+    h, w = (int(v) for v in rle["size"])
+    counts = rle["counts"]
+    if isinstance(counts, (bytes, str)):
+        counts = _rle_counts_from_string(counts.decode("ascii") if isinstance(counts, bytes) else counts)
+    counts = np.asarray(counts, dtype=np.int64)
+    if (counts < 0).any() or counts.sum() != h * w:
+        raise ValueError(f"RLE counts sum to {int(counts.sum())}, expected h*w = {h * w}")
+    values = np.arange(len(counts)) % 2 == 1  # runs alternate, starting with background
+    flat = np.repeat(values, counts)
+    return flat.reshape((w, h)).T.copy()  # column-major, as pycocotools
+
+
+def rle_encode(mask: np.ndarray) -> dict:
+    """Encode an (h, w) bool mask as a compressed COCO RLE (inverse of :func:`rle_decode`)."""
+    mask = np.asarray(mask, dtype=bool)
+    h, w = mask.shape
+    flat = mask.T.reshape(-1).astype(np.int8)
+    change = np.flatnonzero(np.diff(flat)) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    counts = np.diff(bounds).tolist()
+    if flat.size and flat[0] == 1:
+        counts = [0] + counts
+    return {"size": [h, w], "counts": _rle_counts_to_string(counts)}
+
+
+def _rle_counts_from_string(text: str) -> list[int]:
+    """pycocotools' LEB128-like string decoding (5 bits a char, delta against counts[i-2])."""
+    counts: list[int] = []
+    pos = 0
+    while pos < len(text):
+        value, shift, more = 0, 0, True
+        while more:
+            if pos >= len(text):
+                raise ValueError("truncated RLE string")
+            c = ord(text[pos]) - 48
+            value |= (c & 0x1F) << (5 * shift)
+            more = bool(c & 0x20)
+            pos += 1
+            shift += 1
+            if not more and (c & 0x10):
+                value |= -1 << (5 * shift)
+        if len(counts) > 2:
+            value += counts[-2]
+        counts.append(value)
+    return counts
+
+
+def _rle_counts_to_string(counts: list[int]) -> str:
+    chars = []
+    for i, count in enumerate(counts):
+        value = count - counts[i - 2] if i > 2 else count
+        more = True
+        while more:
+            c = value & 0x1F
+            value >>= 5
+            more = (value != -1) if (c & 0x10) else (value != 0)
+            if more:
+                c |= 0x20
+            chars.append(chr(c + 48))
+    return "".join(chars)
+
+
+def polygons_to_mask(polygons: list, height: int, width: int) -> np.ndarray:
+    """Rasterise COCO polygons ``[[x1, y1, x2, y2, ...], ...]`` (pixel coordinates) to a bool mask."""
+    import cv2
+
+    canvas = np.zeros((height, width), dtype=np.uint8)
+    for poly in polygons:
+        pts = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
+        if len(pts) < 3:
+            raise ValueError(f"polygon with {len(pts)} points (need at least 3)")
+        cv2.fillPoly(canvas, [np.round(pts).astype(np.int32)], 1)
+    return canvas.astype(bool)
+
+
+# ---------------------------------------------------------------------------- the set
+@dataclass
+class DetectionSet:
+    """Detections of a sequence, decoded lazily per frame.
+
+    ``loaders`` maps a frame index to a callable returning that frame's instances;
+    ``extras`` holds per-frame pass-through fields (NOCS ``gt_*``); ``skipped`` counts
+    annotations of non-NOCS categories that were ignored.
+    """
+
+    source: str
+    kind: str
+    loaders: dict[int, Callable[[], list[InstanceDetection]]]
+    extras: dict[int, dict] = field(default_factory=dict)
+    skipped: int = 0
+    frame_size: tuple[int, int] | None = None  # (width, height) declared by the file, if any
+
+    def for_frame(self, ref: FrameRef) -> list[InstanceDetection]:
+        """Instances of frame ``ref`` (an empty list when the file has none for it)."""
+        loader = self.loaders.get(ref.index)
+        return loader() if loader is not None else []
+
+    def extras_for(self, ref: FrameRef) -> dict:
+        return self.extras.get(ref.index, {})
+
+
+def _frame_lookup(frames: list[FrameRef]) -> dict[str, int]:
+    """Names a file may use for a frame: file name, stem, stem without ``_color``."""
+    lookup: dict[str, int] = {}
+    for ref in frames:
+        base = os.path.basename(ref.path) if ref.video_frame is None else ref.name
+        stem = os.path.splitext(base)[0]
+        for key in (base, stem, re.sub(r"_color$", "", stem)):
+            lookup.setdefault(key, ref.index)
+    return lookup
+
+
+def _numeric_lookup(frames: list[FrameRef]) -> dict[int, int]:
+    """Integer image id → frame index: numerically named frames use their number, else the index."""
+    lookup = {}
+    stems = [re.sub(r"_color$", "", os.path.splitext(os.path.basename(r.path))[0]) for r in frames]
+    if all(s.isdigit() for s in stems) and frames[0].video_frame is None:
+        for ref, stem in zip(frames, stems):
+            lookup[int(stem)] = ref.index
+    else:
+        lookup = {ref.index: ref.index for ref in frames}
+    return lookup
+
+
+def _check_instance(det: InstanceDetection, where: str) -> InstanceDetection:
+    if not 1 <= det.class_id <= len(CATEGORIES):
+        raise DetectionsFormatError(f"{where}: class id {det.class_id} is not a NOCS class id 1..{len(CATEGORIES)}")
+    if not np.isfinite(det.score):
+        raise DetectionsFormatError(f"{where}: score {det.score} is not finite")
+    return det
+
+
+# ---------------------------------------------------------------------------- COCO JSON
+def _coco_mask(seg, height: int | None, width: int | None, where: str) -> np.ndarray:
+    if isinstance(seg, dict):
+        if "size" not in seg or "counts" not in seg:
+            raise DetectionsFormatError(f"{where}: RLE segmentation needs 'size' and 'counts'")
+        try:
+            return rle_decode(seg)
+        except (ValueError, TypeError) as exc:
+            raise DetectionsFormatError(f"{where}: bad RLE mask: {exc}") from exc
+    if isinstance(seg, list):
+        if height is None or width is None:
+            raise DetectionsFormatError(f"{where}: polygon masks need the image 'width' and 'height' in 'images'")
+        try:
+            return polygons_to_mask(seg, height, width)
+        except (ValueError, TypeError) as exc:
+            raise DetectionsFormatError(f"{where}: bad polygon: {exc}") from exc
+    raise DetectionsFormatError(f"{where}: instance has no mask ('segmentation' must be RLE or polygons)")
+
+
+def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
+    if isinstance(data, list):
+        annotations, images, categories = data, None, None
+    elif isinstance(data, dict) and "annotations" in data:
+        annotations, images, categories = data["annotations"], data.get("images"), data.get("categories")
+    else:
+        raise DetectionsFormatError(f"{path}: COCO file needs an 'annotations' list (or be a list of results)")
+    if not isinstance(annotations, list):
+        raise DetectionsFormatError(f"{path}: 'annotations' must be a list")
+
+    class_of: dict[int, int | None] | None = None
+    if categories is not None:
+        class_of = {}
+        for cat in categories:
+            if not isinstance(cat, dict) or "id" not in cat or "name" not in cat:
+                raise DetectionsFormatError(f"{path}: every category needs 'id' and 'name'")
+            name = str(cat["name"]).lower()
+            class_of[int(cat["id"])] = CATEGORIES.index(name) + 1 if name in CATEGORIES else None
+
+    image_to_frame: dict[int, int] = {}
+    image_sizes: dict[int, tuple[int, int]] = {}
+    if images is not None:
+        by_name = _frame_lookup(frames)
+        unmatched = []
+        for img in images:
+            if not isinstance(img, dict) or "id" not in img or "file_name" not in img:
+                raise DetectionsFormatError(f"{path}: every image needs 'id' and 'file_name'")
+            base = os.path.basename(str(img["file_name"]))
+            stem = os.path.splitext(base)[0]
+            index = by_name.get(base, by_name.get(stem, by_name.get(re.sub(r"_color$", "", stem))))
+            if index is None:
+                unmatched.append(base)
+                continue
+            image_to_frame[int(img["id"])] = index
+            if "width" in img and "height" in img:
+                image_sizes[int(img["id"])] = (int(img["width"]), int(img["height"]))
+        if images and not image_to_frame:
+            raise DetectionsFormatError(f"{path}: none of its {len(images)} images matches an input frame by file "
+                                        f"name (first: {unmatched[0]!r})")
+    else:
+        image_to_frame = _numeric_lookup(frames)
+
+    per_frame: dict[int, list[tuple[dict, str]]] = {}
+    skipped = 0
+    declared_size = None
+    for i, ann in enumerate(annotations):
+        where = f"{path}: annotation {i}"
+        if not isinstance(ann, dict) or "image_id" not in ann or "category_id" not in ann:
+            raise DetectionsFormatError(f"{where} needs 'image_id' and 'category_id'")
+        cat_id = int(ann["category_id"])
+        if class_of is not None:
+            if cat_id not in class_of:
+                raise DetectionsFormatError(f"{where}: category_id {cat_id} is not in 'categories'")
+            class_id = class_of[cat_id]
+            if class_id is None:
+                skipped += 1
+                continue
+        else:
+            class_id = cat_id
+        image_id = int(ann["image_id"])
+        if image_id not in image_to_frame:
+            if images is not None and image_id not in {int(im["id"]) for im in images}:
+                raise DetectionsFormatError(f"{where}: image_id {image_id} is not in 'images'")
+            skipped += 1
+            continue
+        h = w = None
+        if image_id in image_sizes:
+            w, h = image_sizes[image_id]
+        seg = ann.get("segmentation")
+        mask = _coco_mask(seg, h, w, where)  # validates now; decoded again per frame
+        if h is not None and mask.shape != (h, w):
+            raise DetectionsFormatError(f"{where}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is {w}x{h}")
+        declared_size = declared_size or (mask.shape[1], mask.shape[0])
+        score = float(ann.get("score", 1.0))
+        _check_instance(InstanceDetection(class_id, np.zeros(4, np.int64), mask, score), where)
+        entry = dict(ann, _class_id=class_id, _h=h, _w=w)
+        per_frame.setdefault(image_to_frame[image_id], []).append((entry, where))
+
+    def make_loader(entries):
+        def load() -> list[InstanceDetection]:
+            out = []
+            for ann, where in entries:
+                mask = _coco_mask(ann.get("segmentation"), ann["_h"], ann["_w"], where)
+                bbox = mask_to_bbox(mask)
+                if bbox is None:
+                    continue  # an empty mask carries no instance
+                out.append(InstanceDetection(ann["_class_id"], bbox, mask, float(ann.get("score", 1.0))))
+            return out
+        return load
+
+    loaders = {index: make_loader(entries) for index, entries in per_frame.items()}
+    return DetectionSet(path, "coco", loaders, skipped=skipped, frame_size=declared_size)
+
+
+# ---------------------------------------------------------------------------- NOCS pkl
+_NOCS_PRED_KEYS = ("pred_class_ids", "pred_bboxes", "pred_scores", "pred_masks")
+
+
+def _validate_nocs(result, where: str) -> int:
+    """Check one NOCS results dict; return its instance count."""
+    if not isinstance(result, dict):
+        raise DetectionsFormatError(f"{where}: expected a dict of NOCS results, got {type(result).__name__}")
+    missing = [k for k in _NOCS_PRED_KEYS if k not in result]
+    if missing:
+        raise DetectionsFormatError(f"{where}: missing NOCS field(s) {', '.join(missing)}")
+    ids = np.asarray(result["pred_class_ids"]).reshape(-1)
+    n = len(ids)
+    boxes = np.asarray(result["pred_bboxes"])
+    scores = np.asarray(result["pred_scores"]).reshape(-1)
+    masks = np.asarray(result["pred_masks"])
+    if boxes.shape != (n, 4) and not (n == 0 and boxes.size == 0):
+        raise DetectionsFormatError(f"{where}: pred_bboxes has shape {boxes.shape}, expected ({n}, 4)")
+    if scores.shape != (n,):
+        raise DetectionsFormatError(f"{where}: pred_scores has {scores.size} entries for {n} instances")
+    if masks.ndim != 3 or (n and masks.shape[2] != n):
+        raise DetectionsFormatError(f"{where}: pred_masks has shape {masks.shape}, expected (H, W, {n})")
+    bad = [int(c) for c in ids if not 1 <= int(c) <= len(CATEGORIES)]
+    if bad:
+        raise DetectionsFormatError(f"{where}: pred_class_ids {bad} are not NOCS class ids 1..{len(CATEGORIES)}")
+    return n
+
+
+def _nocs_instances(result: dict) -> list[InstanceDetection]:
+    masks = np.asarray(result["pred_masks"]).astype(bool)
+    out = []
+    for i, (cid, score) in enumerate(zip(np.asarray(result["pred_class_ids"]).reshape(-1),
+                                         np.asarray(result["pred_scores"]).reshape(-1))):
+        mask = masks[:, :, i]
+        bbox = mask_to_bbox(mask)
+        if bbox is None:
+            continue
+        out.append(InstanceDetection(int(cid), bbox, mask, float(score)))
+    return out
+
+
+def _read_pkl(path: str):
+    """Unpickle with the NOCS results module's restricted unpickler (plain containers + numpy only)."""
+    from pathlib import Path
+
+    from lapose.formats.nocs_results import _load_pickle
+
+    try:
+        return _load_pickle(Path(path))
+    except ValueError as exc:
+        raise DetectionsFormatError(str(exc)) from exc
+
+
+def _nocs_name(result: dict, fallback: str) -> str:
+    image_path = str(result.get("image_path", "")) or fallback
+    stem = os.path.splitext(os.path.basename(image_path.rstrip("/")))[0]
+    return re.sub(r"^results_(test|val|train)_", "", re.sub(r"_color$", "", stem))
+
+
+def _load_nocs(path: str, frames: list[FrameRef]) -> DetectionSet:
+    # (name, loader of the dict, dict-once-for-validation) per image
+    items: list[tuple[str, Callable[[], dict], dict]] = []
+    if os.path.isdir(path):
+        files = sorted((f for f in os.listdir(path) if f.endswith(".pkl")), key=natural_key)
+        if not files:
+            raise DetectionsFormatError(f"{path}: folder holds no .pkl files")
+        for f in files:
+            full = os.path.join(path, f)
+            result = _read_pkl(full)
+            _validate_nocs(result, full)
+            # keep only the mask shape in memory; masks are read again per frame
+            light = {k: v for k, v in result.items() if k != "pred_masks"}
+            light["pred_masks"] = np.empty(np.asarray(result["pred_masks"]).shape[:2] + (0,), bool)
+            light["_n"] = len(np.asarray(result["pred_class_ids"]).reshape(-1))
+            items.append((_nocs_name(result, f), lambda full=full: _read_pkl(full), light))
+    else:
+        data = _read_pkl(path)
+        results = data if isinstance(data, list) else [data]
+        for i, result in enumerate(results):
+            items.append((_nocs_name(result, f"{i}") if isinstance(result, dict) else str(i),
+                          lambda result=result: result, result))
+    extras: dict[int, dict] = {}
+    for name, _, result in items:
+        if "_n" not in result:
+            _validate_nocs(result, f"{path} ({name})")
+    lookup = _frame_lookup(frames)
+    matched = [lookup.get(name) for name, _, _ in items]
+    if all(m is None for m in matched):
+        if len(items) != len(frames):
+            raise DetectionsFormatError(f"{path}: no image_path matches an input frame name and it holds "
+                                        f"{len(items)} images for {len(frames)} frames, so they cannot be paired")
+        matched = list(range(len(frames)))  # same count, natural order
+    loaders, frame_size = {}, None
+    for (name, load, result), index in zip(items, matched):
+        if index is None:
+            continue
+        if index in loaders:
+            raise DetectionsFormatError(f"{path}: two results name the same frame {name!r}")
+        loaders[index] = lambda load=load: _nocs_instances(load())
+        extras[index] = {k: v for k, v in result.items() if k not in ("pred_masks", "_n")}
+        h, w = np.asarray(result["pred_masks"]).shape[:2]
+        frame_size = frame_size or (w, h)
+    return DetectionSet(path, "nocs", loaders, extras, frame_size=frame_size)
+
+
+# ---------------------------------------------------------------------------- entry point
+def load_detections(path: str, frames: list[FrameRef]) -> DetectionSet:
+    """Load and validate a detections file or folder for ``frames``.
+
+    Raises ``FileNotFoundError`` for a missing path and :class:`DetectionsFormatError`
+    (a ``ValueError``) naming the problem for anything malformed.
+    """
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"detections {path!r} do not exist")
+    if os.path.isdir(path) or path.endswith((".pkl", ".pickle")):
+        return _load_nocs(path, frames)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DetectionsFormatError(f"{path}: not valid JSON ({exc}); expected COCO instance JSON or a NOCS pkl")
+    return _load_coco(path, data, frames)

@@ -1,0 +1,236 @@
+"""Frame sources: a folder of images, a video file or a glob pattern.
+
+Images are read with OpenImageIO (PNG, JPEG, EXR, TIFF, ...), videos with OpenCV.
+Every frame comes out as an (H, W, 3) uint8 RGB array; frames may be of any size.
+Folder and glob listings are sorted *naturally* (``frame2`` before ``frame10``).
+"""
+from __future__ import annotations
+
+import glob
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+#: Still-image extensions read through OpenImageIO (lower case, with the dot).
+IMAGE_EXTENSIONS: frozenset[str] = frozenset({".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".bmp"})
+#: Video containers read through OpenCV.
+VIDEO_EXTENSIONS: frozenset[str] = frozenset({".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg"})
+
+#: File-name suffixes of NOCS auxiliary images that must not be taken as frames.
+_NOCS_AUX = re.compile(r"_(coord|depth|mask|nocs|label)\.[^.]+$", re.IGNORECASE)
+
+
+class FrameReadError(RuntimeError):
+    """A single frame could not be decoded (the run records it as failed and goes on)."""
+
+
+def natural_key(text: str) -> list:
+    """Sort key that orders embedded integers numerically: ``a2 < a10``."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", text)]
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One input frame: its 0-based ``index`` in the sequence, and where it comes from.
+
+    ``path`` is the image file, or the video file for video frames (``video_frame`` is then
+    the 0-based frame number in the video, else None).  ``name`` is a short stable label
+    used for per-frame output files (the file stem, or ``frame_000012`` for videos).
+    """
+
+    index: int
+    path: str
+    name: str
+    video_frame: int | None = None
+
+    @property
+    def label(self) -> str:
+        """Human-readable reference used in logs and in ``poses.jsonl`` (``video.mp4#12``)."""
+        return self.path if self.video_frame is None else f"{self.path}#{self.video_frame}"
+
+
+def _unique_names(paths: list[str]) -> list[str]:
+    """File stems, disambiguated with the index when two frames share a stem."""
+    stems = [Path(p).stem for p in paths]
+    if len(set(stems)) == len(stems):
+        return stems
+    return [f"{i:06d}_{s}" for i, s in enumerate(stems)]
+
+
+def _frames_from_paths(paths: list[str]) -> list[FrameRef]:
+    paths = sorted(paths, key=lambda p: natural_key(os.path.basename(p)) + natural_key(p))
+    return [FrameRef(i, p, n) for i, (p, n) in enumerate(zip(paths, _unique_names(paths)))]
+
+
+def _is_frame_file(path: str) -> bool:
+    return os.path.splitext(path)[1].lower() in IMAGE_EXTENSIONS and not _NOCS_AUX.search(os.path.basename(path))
+
+
+def list_frames(source: str | os.PathLike) -> list[FrameRef]:
+    """List the frames of ``source`` (folder, video file or glob), naturally sorted.
+
+    In a folder, NOCS auxiliary images (``*_coord.png``, ``*_depth.png``, ``*_mask.png``)
+    are skipped so that a generated sequence folder can be given as it is.  A folder without
+    images but with a ``frames/`` or ``rgb/`` sub-folder (generator and BOP layouts) uses it.
+    Raises ``FileNotFoundError`` for a missing path and ``ValueError`` for no frames.
+    """
+    source = str(source)
+    if any(ch in source for ch in "*?["):
+        paths = [p for p in glob.glob(source, recursive=True) if os.path.isfile(p) and _is_frame_file(p)]
+        if not paths:
+            raise ValueError(f"glob {source!r} matches no image files ({', '.join(sorted(IMAGE_EXTENSIONS))})")
+        return _frames_from_paths(paths)
+    if not os.path.exists(source):
+        raise FileNotFoundError(f"input {source!r} does not exist")
+    if os.path.isdir(source):
+        paths = [os.path.join(source, f) for f in os.listdir(source)]
+        paths = [p for p in paths if os.path.isfile(p) and _is_frame_file(p)]
+        if not paths:
+            for sub in ("frames", "rgb", "images"):
+                if os.path.isdir(os.path.join(source, sub)):
+                    return list_frames(os.path.join(source, sub))
+            raise ValueError(f"input folder {source!r} holds no image files "
+                             f"({', '.join(sorted(IMAGE_EXTENSIONS))})")
+        return _frames_from_paths(paths)
+    ext = os.path.splitext(source)[1].lower()
+    if ext in VIDEO_EXTENSIONS:
+        count = count_video_frames(source)
+        if count == 0:
+            raise ValueError(f"video {source!r} has no readable frames")
+        return [FrameRef(i, source, f"frame_{i:06d}", i) for i in range(count)]
+    if ext in IMAGE_EXTENSIONS:
+        return _frames_from_paths([source])
+    raise ValueError(f"input {source!r} is neither a folder, a glob, an image nor a video "
+                     f"({', '.join(sorted(VIDEO_EXTENSIONS))})")
+
+
+def count_video_frames(path: str) -> int:
+    """Number of decodable frames, counted by grabbing them (container counts can be wrong)."""
+    import cv2
+
+    cap = cv2.VideoCapture(path)
+    if not cap.isOpened():
+        raise ValueError(f"OpenCV cannot open video {path!r}")
+    count = 0
+    try:
+        while cap.grab():
+            count += 1
+    finally:
+        cap.release()
+    return count
+
+
+def _to_uint8_rgb(pixels: np.ndarray, fmt: str) -> np.ndarray:
+    """Convert OIIO pixels (H, W, C) to uint8 RGB; float data (EXR) is taken as linear and sRGB-encoded."""
+    if pixels.ndim == 2:
+        pixels = pixels[..., None]
+    channels = pixels.shape[2]
+    if channels == 1:
+        pixels = np.repeat(pixels, 3, axis=2)
+    elif channels == 2:  # grey + alpha
+        pixels = np.repeat(pixels[..., :1], 3, axis=2)
+    else:
+        pixels = pixels[..., :3]
+    if pixels.dtype == np.uint8:
+        return np.ascontiguousarray(pixels)
+    if pixels.dtype == np.uint16:
+        return np.ascontiguousarray((pixels.astype(np.float32) / 257.0 + 0.5).astype(np.uint8))
+    linear = np.clip(np.nan_to_num(pixels.astype(np.float32)), 0.0, 1.0)
+    if fmt in ("half", "float", "double"):
+        srgb = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * np.power(linear, 1 / 2.4) - 0.055)
+    else:
+        srgb = linear
+    return np.ascontiguousarray((srgb * 255.0 + 0.5).astype(np.uint8))
+
+
+def read_image(path: str) -> np.ndarray:
+    """Read a still image as (H, W, 3) uint8 RGB with OpenImageIO; ``FrameReadError`` if it fails."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise FrameReadError(f"cannot open image {path!r}: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        fmt = str(spec.format)
+        native = fmt in ("uint8", "uint16")
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, fmt if native else "float")
+        if pixels is None or inp.has_error:
+            raise FrameReadError(f"cannot decode image {path!r}: {inp.geterror() or 'truncated or corrupt data'}")
+    finally:
+        inp.close()
+    pixels = np.asarray(pixels)
+    if pixels.size == 0:
+        raise FrameReadError(f"image {path!r} has no pixels")
+    return _to_uint8_rgb(pixels, fmt)
+
+
+def image_size(path: str) -> tuple[int, int]:
+    """(width, height) of a still image from its header, without decoding pixels."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise FrameReadError(f"cannot open image {path!r}: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        return int(spec.width), int(spec.height)
+    finally:
+        inp.close()
+
+
+class FrameReader:
+    """Reads :class:`FrameRef` frames; keeps one OpenCV capture open for sequential video access."""
+
+    def __init__(self) -> None:
+        self._cap = None
+        self._cap_path: str | None = None
+        self._next_frame = 0
+
+    def read(self, ref: FrameRef) -> np.ndarray:
+        """(H, W, 3) uint8 RGB pixels of ``ref``; raises :class:`FrameReadError`."""
+        if ref.video_frame is None:
+            return read_image(ref.path)
+        return self._read_video(ref.path, ref.video_frame)
+
+    def _read_video(self, path: str, frame: int) -> np.ndarray:
+        import cv2
+
+        if self._cap is None or self._cap_path != path or frame < self._next_frame:
+            self.close()
+            self._cap = cv2.VideoCapture(path)
+            self._cap_path, self._next_frame = path, 0
+            if not self._cap.isOpened():
+                raise FrameReadError(f"OpenCV cannot open video {path!r}")
+        # Grab forward to the wanted frame: exact (unlike CAP_PROP_POS_FRAMES seeking on some codecs).
+        while self._next_frame < frame:
+            if not self._cap.grab():
+                raise FrameReadError(f"video {path!r} ends before frame {frame}")
+            self._next_frame += 1
+        ok, bgr = self._cap.read()
+        self._next_frame += 1
+        if not ok or bgr is None:
+            raise FrameReadError(f"cannot decode frame {frame} of video {path!r}")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+        self._cap, self._cap_path, self._next_frame = None, None, 0
+
+    def __enter__(self) -> "FrameReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def frame_size(ref: FrameRef, reader: FrameReader | None = None) -> tuple[int, int]:
+    """(width, height) of a frame (header only for images)."""
+    if ref.video_frame is None:
+        return image_size(ref.path)
+    rgb = (reader or FrameReader()).read(ref)
+    return rgb.shape[1], rgb.shape[0]

@@ -1,0 +1,666 @@
+"""``lapose run`` orchestration: validate, infer per chunk of frames, then build the outputs.
+
+1. **Validate** everything before any work: frames, camera, detections file or detector
+   checkpoint, pose checkpoint, options.  Bad input raises ``ValueError`` / ``FileNotFoundError``.
+2. **Infer** in fixed chunks of ``chunk_frames`` frames: decode, detect (or read the
+   detections file), then one batched LaPose call over every object of the chunk.  Each
+   frame's raw result is cached atomically under ``OUT/cache/frames/`` and the manifest
+   records the chunk as done.  Chunks are fixed by frame index, so a resumed run batches
+   exactly as an uninterrupted one and produces the same numbers.  A frame that cannot be
+   decoded (or whose detections do not fit it) is recorded as failed; the run goes on.
+3. **Post-process** from the caches (cheap, always redone): tracking, one metric scale per
+   track, optional smoothing, then ``poses.jsonl`` (through :mod:`lapose.formats.poses`),
+   the BOP/NOCS exports, overlays, the overlay video and the summary.
+"""
+from __future__ import annotations
+
+import io
+import logging
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from lapose import __version__
+from lapose.categories import CATEGORIES, category, is_symmetric
+from lapose.formats.poses import FramePoses, ModelInfo, PoseInstance, write_poses
+
+from . import exports, overlays
+from .camera import CameraModel, check_size, resolve_camera
+from .detections import DetectionSet, InstanceDetection, load_detections
+from .inputs import FrameReader, FrameReadError, FrameRef, frame_size, list_frames
+from .manifest import RunManifest, atomic_write_bytes, atomic_write_json, file_sha256, prepare_output
+from .scale import KnownSize, track_scale
+from .smoothing import smooth_track
+from .tracking import TrackerConfig, TrackInput, track_sequence
+
+LOG = logging.getLogger("lapose.run")
+
+#: Where ``lapose run`` looks for the bundled models when --ckpt / --detector are not given.
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_POSE_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "lapose_default.pt",
+                                              REPO_ROOT / "models" / "default.pt")
+DEFAULT_DETECTOR_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "detector_default.pt",)
+
+DETECTIONS_HELP = ("give --detections FILE (COCO instance JSON with masks, or a NOCS/DualPoseNet results pkl "
+                   "or folder of them), or --detector CKPT (train one with `lapose train-detector --data DIR "
+                   "--out DIR`)")
+
+
+# ---------------------------------------------------------------------------- interfaces
+class Estimator(Protocol):
+    """What the runner needs of ``lapose.model.inference.PoseEstimator``."""
+
+    model_id: str
+    version: str
+
+    def predict(self, frames: Sequence[tuple[np.ndarray, Any, list]]) -> list[list[Any]]: ...
+
+
+class InstanceDetector(Protocol):
+    """What the runner needs of ``pipeline.detector.Detector``."""
+
+    def detect(self, images: Sequence[np.ndarray]) -> list[list[InstanceDetection]]: ...
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything ``lapose run`` was asked to do (paths as given by the user).
+
+    ``object_sizes`` / ``track_sizes``: known sizes (see :mod:`.scale`); ``smooth_sigma``:
+    Gaussian smoothing width in frames (0 = off); ``chunk_frames``: frames per batched model
+    call and per manifest update; ``min_score``: detections below it are dropped.
+    """
+
+    input: str
+    out: str
+    checkpoint: str | None = None
+    scale_checkpoint: str | None = None
+    detector: str | None = None
+    detections: str | None = None
+    camera: str | None = None
+    fov: float | None = None
+    object_sizes: dict[str, KnownSize] = field(default_factory=dict)
+    track_sizes: dict[int, KnownSize] = field(default_factory=dict)
+    smooth_sigma: float = 0.0
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    min_score: float = 0.0
+    device: str = "cpu"
+    batch_size: int = 16
+    chunk_frames: int = 8
+    overlays: bool = True
+    video: bool = True
+    heatmap: bool = False
+    fps: float | None = None
+    bop_scene_id: int = 0
+    resume: bool = False
+    overwrite: bool = False
+    progress: str = "auto"  # auto | bar | log | none
+
+
+@dataclass
+class RunSummary:
+    """Counts and timings of a run; ``failed`` maps frame label → error."""
+
+    out: str
+    frames: int = 0
+    done: int = 0
+    objects: int = 0
+    tracks: int = 0
+    failed: dict[str, str] = field(default_factory=dict)
+    seconds: float = 0.0
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    processed_objects: int = 0  # objects inferred in this invocation (for objects/s)
+    inference_seconds: float = 0.0
+    nothing_to_do: bool = False
+
+    @property
+    def objects_per_second(self) -> float:
+        return self.processed_objects / self.inference_seconds if self.inference_seconds > 0 else 0.0
+
+    def text(self) -> str:
+        lines = [f"lapose run: {self.done}/{self.frames} frames done, {self.objects} objects in {self.tracks} tracks, "
+                 f"{len(self.failed)} failed frame(s)"]
+        if self.processed_objects:
+            lines.append(f"  this invocation: {self.processed_objects} objects in {self.inference_seconds:.1f} s "
+                         f"({self.objects_per_second:.2f} objects/s); total {self.seconds:.1f} s")
+        if self.stage_seconds:
+            lines.append("  stages: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.stage_seconds.items()))
+        for label, err in list(self.failed.items())[:20]:
+            lines.append(f"  FAILED {label}: {err}")
+        if len(self.failed) > 20:
+            lines.append(f"  ... and {len(self.failed) - 20} more failed frames (see manifest.json)")
+        lines.append(f"  outputs in {self.out}")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["objects_per_second"] = self.objects_per_second
+        return d
+
+
+# ---------------------------------------------------------------------------- progress
+class Progress:
+    """A tqdm bar on a terminal, periodic log lines otherwise (CI, containers, pipes)."""
+
+    def __init__(self, total: int, mode: str = "auto", desc: str = "frames") -> None:
+        self.total, self.count, self.objects = total, 0, 0
+        self.start = self._last_log = time.perf_counter()
+        use_bar = mode == "bar" or (mode == "auto" and sys.stderr.isatty())
+        self.mode = "none" if mode == "none" else ("bar" if use_bar else "log")
+        self._bar = None
+        if self.mode == "bar":
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr)
+
+    def update(self, frames: int, objects: int) -> None:
+        self.count += frames
+        self.objects += objects
+        elapsed = time.perf_counter() - self.start
+        if self._bar is not None:
+            self._bar.update(frames)
+            self._bar.set_postfix(objects=self.objects, obj_s=f"{self.objects / max(elapsed, 1e-9):.2f}")
+        elif self.mode == "log":
+            now = time.perf_counter()
+            if now - self._last_log >= 5.0 or self.count >= self.total:
+                self._last_log = now
+                LOG.info("progress: %d/%d frames, %d objects, %.2f objects/s", self.count, self.total,
+                         self.objects, self.objects / max(elapsed, 1e-9))
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+# ---------------------------------------------------------------------------- caches
+def _cache_path(out: Path, index: int) -> Path:
+    return out / "cache" / "frames" / f"{index:06d}.npz"
+
+
+def _save_frame_cache(path: Path, intr, dets: list[InstanceDetection], poses: list[Any],
+                      timings: dict[str, float]) -> None:
+    """Per-frame raw result (detections + model outputs), one atomic npz."""
+    n = len(dets)
+    h, w = int(intr.height), int(intr.width)
+    streams = sorted({k for p in poses for k in (p.uncertainty or {})})
+    arrays = {
+        "K": intr.K, "size_hw": np.array([h, w]),
+        "class_ids": np.array([d.class_id for d in dets], np.int64),
+        "bboxes": np.array([d.bbox for d in dets], np.int64).reshape(n, 4),
+        "scores": np.array([d.score for d in dets], np.float64),
+        "masks": np.packbits(np.array([d.mask for d in dets], bool).reshape(n, -1), axis=1) if n
+        else np.zeros((0, 0), np.uint8),
+        "R": np.array([np.asarray(p.R, np.float64) for p in poses]).reshape(n, 3, 3),
+        "t_norm": np.array([np.asarray(p.t_norm, np.float64) for p in poses]).reshape(n, 3),
+        "s_norm": np.array([np.asarray(p.s_norm, np.float64) for p in poses]).reshape(n, 3),
+        "d": np.array([float(p.d) for p in poses], np.float64),
+        "streams": np.array(streams, dtype="U16"),
+        "uncertainty": np.array([[float((p.uncertainty or {}).get(s, np.nan)) for s in streams] for p in poses],
+                                np.float64).reshape(n, len(streams)),
+        "timings": np.array([timings.get(k, 0.0) for k in ("decode", "detect", "pose")]),
+    }
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+@dataclass
+class _Cached:
+    index: int
+    K: np.ndarray
+    hw: tuple[int, int]
+    class_ids: np.ndarray
+    bboxes: np.ndarray
+    scores: np.ndarray
+    packed_masks: np.ndarray
+    R: np.ndarray
+    t_norm: np.ndarray
+    s_norm: np.ndarray
+    d: np.ndarray
+    streams: list[str]
+    uncertainty: np.ndarray
+    timings: np.ndarray
+
+    def masks(self, step: int = 1) -> list[np.ndarray]:
+        h, w = self.hw
+        return [np.unpackbits(p, count=h * w).reshape(h, w).astype(bool)[::step, ::step] for p in self.packed_masks]
+
+
+def _load_frame_cache(path: Path, index: int) -> _Cached:
+    with np.load(path) as z:
+        h, w = (int(v) for v in z["size_hw"])
+        return _Cached(index, z["K"], (h, w), z["class_ids"], z["bboxes"], z["scores"], z["masks"], z["R"],
+                       z["t_norm"], z["s_norm"], z["d"], [str(s) for s in z["streams"]], z["uncertainty"],
+                       z["timings"])
+
+
+# ---------------------------------------------------------------------------- setup
+def _first_frame_size(frames: list[FrameRef], reader: FrameReader) -> tuple[int, int]:
+    """Size of the first readable frame (a corrupt first frame must not stop the run)."""
+    errors = []
+    for ref in frames[: min(len(frames), 16)]:
+        try:
+            return frame_size(ref, reader)
+        except FrameReadError as exc:
+            errors.append(str(exc))
+    raise ValueError(f"none of the first {min(len(frames), 16)} frames can be read: {errors[0]}")
+
+
+def resolve_checkpoint(path: str | None, defaults: tuple[Path, ...], what: str, help_text: str) -> str:
+    """The checkpoint to use: ``path`` (must exist) or the first bundled default that exists."""
+    if path is not None:
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{what} checkpoint {path!r} does not exist")
+        return path
+    for candidate in defaults:
+        if candidate.is_file():
+            return str(candidate)
+    raise ValueError(f"no {what} checkpoint given and no bundled one found "
+                     f"({', '.join(str(p) for p in defaults)}); {help_text}")
+
+
+def load_estimator(checkpoint: str, scale_checkpoint: str | None, device: str, batch_size: int) -> Estimator:
+    """``PoseEstimator.from_checkpoint`` with a clear error for a wrong or corrupt file."""
+    from lapose.model.inference import PoseEstimator
+
+    try:
+        return PoseEstimator.from_checkpoint(checkpoint, scale_checkpoint=scale_checkpoint, device=device,
+                                             batch_size=batch_size)
+    except (FileNotFoundError, ValueError) as exc:
+        raise ValueError(f"cannot use pose checkpoint {checkpoint!r}: {exc}") from exc
+    except Exception as exc:  # torch.load / state-dict errors on a file that is not a LaPose checkpoint
+        raise ValueError(f"cannot use pose checkpoint {checkpoint!r}: not a LaPose checkpoint "
+                         f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+
+
+def load_detector(checkpoint: str, device: str) -> InstanceDetector:
+    from pipeline.detector import Detector
+
+    try:
+        return Detector.from_checkpoint(checkpoint, device=device)
+    except (FileNotFoundError, ValueError) as exc:
+        raise ValueError(f"cannot use detector checkpoint {checkpoint!r}: {exc}") from exc
+    except Exception as exc:
+        raise ValueError(f"cannot use detector checkpoint {checkpoint!r}: not a lapose detector checkpoint "
+                         f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+
+
+def _to_model_detection(det: InstanceDetection):
+    from lapose.model.inference import Detection
+
+    return Detection(class_id=int(det.class_id), bbox=np.asarray(det.bbox, np.int64), mask=det.mask,
+                     score=float(det.score))
+
+
+# ---------------------------------------------------------------------------- the run
+@dataclass
+class PreparedRun:
+    """Validated inputs of a run (the result of :func:`prepare_run`)."""
+
+    config: RunConfig
+    frames: list[FrameRef]
+    frame_size: tuple[int, int]
+    camera: CameraModel
+    detections: DetectionSet | None
+    checkpoint: str
+    detector_checkpoint: str | None
+    inference: dict
+    post: dict
+
+
+def prepare_run(cfg: RunConfig) -> PreparedRun:
+    """Check every input of ``cfg`` and resolve defaults; raises before any output is written."""
+    if cfg.detections is not None and cfg.detector is not None:
+        raise ValueError("give either --detections or --detector, not both")
+    if cfg.chunk_frames < 1 or cfg.batch_size < 1:
+        raise ValueError("--chunk-frames and --batch-size must be at least 1")
+    frames = list_frames(cfg.input)
+    with FrameReader() as reader:
+        size = _first_frame_size(frames, reader)
+    camera = resolve_camera(cfg.camera, cfg.fov, cfg.input, size)
+    detections = None
+    detector_ckpt = None
+    if cfg.detections is not None:
+        detections = load_detections(cfg.detections, frames)
+        if detections.frame_size is not None and detections.frame_size != size:
+            raise ValueError(f"detections {cfg.detections!r} have {detections.frame_size[0]}x"
+                             f"{detections.frame_size[1]} masks but the frames are {size[0]}x{size[1]}")
+        if not detections.loaders:
+            raise ValueError(f"detections {cfg.detections!r} hold no instance of the six categories "
+                             f"({', '.join(CATEGORIES)}) for any input frame")
+    else:
+        detector_ckpt = resolve_checkpoint(cfg.detector, DEFAULT_DETECTOR_CHECKPOINTS, "detector", DETECTIONS_HELP)
+    checkpoint = resolve_checkpoint(cfg.checkpoint, DEFAULT_POSE_CHECKPOINTS, "pose",
+                                    "give one with --ckpt CKPT (see docs/pipeline.md)")
+    if cfg.scale_checkpoint is not None and not os.path.isfile(cfg.scale_checkpoint):
+        raise FileNotFoundError(f"scale checkpoint {cfg.scale_checkpoint!r} does not exist")
+    inference = {
+        "input": os.path.abspath(cfg.input) if "*" not in cfg.input else cfg.input,
+        "frames": len(frames),
+        "camera": camera.to_dict(),
+        "detections": None if detections is None else {"path": os.path.abspath(cfg.detections),
+                                                        "sha256": file_sha256(cfg.detections)},
+        "detector": None if detector_ckpt is None else {"path": os.path.abspath(detector_ckpt),
+                                                        "sha256": file_sha256(detector_ckpt)},
+        "model": {"path": os.path.abspath(checkpoint), "sha256": file_sha256(checkpoint)},
+        "scale_model": None if cfg.scale_checkpoint is None else {
+            "path": os.path.abspath(cfg.scale_checkpoint), "sha256": file_sha256(cfg.scale_checkpoint)},
+        "min_score": cfg.min_score,
+        "chunk_frames": cfg.chunk_frames,
+        "batch_size": cfg.batch_size,
+    }
+    post = {
+        "object_sizes": {k: v.to_text() for k, v in sorted(cfg.object_sizes.items())},
+        "track_sizes": {str(k): v.to_text() for k, v in sorted(cfg.track_sizes.items())},
+        "smooth_sigma": cfg.smooth_sigma, "tracker": asdict(cfg.tracker),
+        "overlays": cfg.overlays, "video": cfg.video, "heatmap": cfg.heatmap, "bop_scene_id": cfg.bop_scene_id,
+    }
+    return PreparedRun(cfg, frames, size, camera, detections, checkpoint, detector_ckpt, inference, post)
+
+
+def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
+                 detector: InstanceDetector | None = None,
+                 should_stop: Callable[[int], bool] | None = None) -> RunSummary:
+    """Run ``lapose run`` end to end; returns the summary (``summary.failed`` non-empty → exit 1).
+
+    ``estimator`` / ``detector`` override the checkpoints (tests, benchmarks);
+    ``should_stop(chunk_index)`` lets tests interrupt after a chunk.
+    """
+    t_start = time.perf_counter()
+    prep = prepare_run(cfg)
+    out = Path(cfg.out)
+    # Load models before touching OUT, so a wrong checkpoint leaves nothing behind.
+    if estimator is None:
+        estimator = load_estimator(prep.checkpoint, cfg.scale_checkpoint, cfg.device, cfg.batch_size)
+    if prep.detections is None and detector is None:
+        detector = load_detector(prep.detector_checkpoint, cfg.device)
+    frame_inputs = [{"index": r.index, "image": r.label} for r in prep.frames]
+    manifest, resumed = prepare_output(out, prep.inference, prep.post, frame_inputs, __version__,
+                                       cfg.resume, cfg.overwrite)
+    summary = RunSummary(out=str(out), frames=len(prep.frames))
+    stage = {"decode": 0.0, "detect": 0.0, "pose": 0.0, "write": 0.0}
+
+    chunk = cfg.chunk_frames
+    chunks = [prep.frames[i:i + chunk] for i in range(0, len(prep.frames), chunk)]
+    todo = [(k, [r for r in c if not manifest.is_done(r.index)]) for k, c in enumerate(chunks)]
+    todo = [(k, c) for k, c in todo if c]
+    remaining = sum(len(c) for _, c in todo)
+    if resumed and not todo and manifest.data.get("status", "").startswith("complete") \
+            and manifest.data.get("post_done") == prep.post:
+        LOG.info("the run in %s is already complete; nothing to do (use --overwrite to redo it)", out)
+        summary.nothing_to_do = True
+        _fill_counts(summary, manifest, prep)
+        return summary
+    if resumed:
+        LOG.info("resuming %s: %d of %d frames left", out, remaining, len(prep.frames))
+    progress = Progress(remaining, cfg.progress)
+    model_info = ModelInfo(str(getattr(estimator, "model_id", Path(prep.checkpoint).stem)),
+                           str(getattr(estimator, "version", __version__)))
+    reader = FrameReader()
+    t_infer = time.perf_counter()
+    try:
+        for k, refs in todo:
+            if should_stop is not None and should_stop(k):
+                raise KeyboardInterrupt
+            n_obj = _process_chunk(prep, refs, reader, estimator, detector, manifest, out, stage)
+            summary.processed_objects += n_obj
+            manifest.save()
+            progress.update(len(refs), n_obj)
+    finally:
+        reader.close()
+        progress.close()
+    summary.inference_seconds = time.perf_counter() - t_infer
+
+    t_post = time.perf_counter()
+    frames_poses, n_tracks, extras, orders = build_poses(prep, manifest, out, model_info)
+    write_poses(out / "poses.jsonl", frames_poses)
+    stage["write"] += time.perf_counter() - t_post
+    t_exp = time.perf_counter()
+    write_exports(prep, manifest, out, frames_poses, extras)
+    stage["export"] = time.perf_counter() - t_exp
+    if cfg.overlays:
+        t_ov = time.perf_counter()
+        write_overlays(prep, manifest, out, frames_poses, orders)
+        stage["overlay"] = time.perf_counter() - t_ov
+
+    summary.tracks = n_tracks
+    summary.stage_seconds = {k: round(v, 3) for k, v in stage.items()}
+    summary.seconds = time.perf_counter() - t_start
+    _fill_counts(summary, manifest, prep)
+    manifest.data["status"] = "complete_with_failures" if summary.failed else "complete"
+    manifest.data["post_done"] = prep.post
+    manifest.data["summary"] = {"frames": summary.frames, "done": summary.done, "objects": summary.objects,
+                                "tracks": summary.tracks, "failed": summary.failed}
+    atomic_write_json(out / "summary.json", summary.to_dict())
+    manifest.save()
+    return summary
+
+
+def _fill_counts(summary: RunSummary, manifest: RunManifest, prep: PreparedRun) -> None:
+    labels = {r.index: r.label for r in prep.frames}
+    summary.failed = {labels[i]: err for i, err in sorted(manifest.failed().items()) if i in labels}
+    done = [manifest.frame_record(r.index) for r in prep.frames if manifest.is_done(r.index)]
+    summary.done = len(done)
+    summary.objects = sum(int(rec.get("objects", 0)) for rec in done)
+    if summary.nothing_to_do and manifest.data.get("summary"):
+        summary.tracks = int(manifest.data["summary"].get("tracks", 0))
+
+
+def _process_chunk(prep: PreparedRun, refs: list[FrameRef], reader: FrameReader, estimator: Estimator,
+                   detector: InstanceDetector | None, manifest: RunManifest, out: Path,
+                   stage: dict[str, float]) -> int:
+    """Decode, detect and pose one chunk; cache each frame; record done/failed in the manifest."""
+    cfg = prep.config
+    ok: list[tuple[FrameRef, np.ndarray, Any, dict]] = []
+    for ref in refs:
+        t0 = time.perf_counter()
+        try:
+            rgb = reader.read(ref)
+            intr = prep.camera.for_frame(ref.name, ref.index)
+            check_size(intr, (rgb.shape[1], rgb.shape[0]), prep.camera.source)
+        except (FrameReadError, ValueError) as exc:
+            manifest.mark_failed(ref.index, str(exc))
+            LOG.warning("frame %s failed: %s", ref.label, exc)
+            continue
+        dt = time.perf_counter() - t0
+        stage["decode"] += dt
+        ok.append((ref, rgb, intr, {"decode": dt}))
+
+    per_frame_dets: list[list[InstanceDetection]] = []
+    t0 = time.perf_counter()
+    if prep.detections is not None:
+        kept = []
+        for item in ok:
+            ref, rgb = item[0], item[1]
+            dets = [d for d in prep.detections.for_frame(ref) if d.score >= cfg.min_score]
+            bad = [d for d in dets if d.mask.shape != rgb.shape[:2]]
+            if bad:
+                msg = (f"detection masks are {bad[0].mask.shape[1]}x{bad[0].mask.shape[0]} but the frame is "
+                       f"{rgb.shape[1]}x{rgb.shape[0]}")
+                manifest.mark_failed(ref.index, msg)
+                LOG.warning("frame %s failed: %s", ref.label, msg)
+                continue
+            kept.append(item)
+            per_frame_dets.append(dets)
+        ok = kept
+    elif ok:
+        per_frame_dets = [[d for d in dets if d.score >= cfg.min_score]
+                          for dets in detector.detect([item[1] for item in ok])]
+    t_detect = time.perf_counter() - t0
+    stage["detect"] += t_detect
+
+    t0 = time.perf_counter()
+    batch = [(rgb, intr, [_to_model_detection(d) for d in dets]) for (ref, rgb, intr, _), dets in zip(ok, per_frame_dets)]
+    results: list[list[Any] | Exception] = []
+    if batch:
+        try:
+            results = list(estimator.predict(batch))
+        except Exception as exc:  # isolate the frame that breaks the batch, keep the others
+            LOG.warning("batched pose inference failed (%s); retrying frame by frame", exc)
+            results = []
+            for item in batch:
+                try:
+                    results.append(estimator.predict([item])[0])
+                except Exception as frame_exc:  # noqa: BLE001 - recorded per frame
+                    results.append(frame_exc)
+    t_pose = time.perf_counter() - t0
+    stage["pose"] += t_pose
+
+    n_objects = 0
+    n_total = max(1, sum(len(d) for d in per_frame_dets))
+    t0 = time.perf_counter()
+    for (ref, rgb, intr, timings), dets, res in zip(ok, per_frame_dets, results):
+        if isinstance(res, Exception):
+            manifest.mark_failed(ref.index, f"pose inference failed: {res}")
+            continue
+        # Per-frame share of the batched stages, proportional to its objects.
+        share = len(dets) / n_total
+        timings.update(detect=t_detect / max(1, len(ok)), pose=t_pose * share)
+        _save_frame_cache(_cache_path(out, ref.index), intr, dets, res, timings)
+        manifest.mark_done(ref.index, len(dets), sum(timings.values()))
+        n_objects += len(dets)
+    stage["write"] += time.perf_counter() - t0
+    return n_objects
+
+
+# ---------------------------------------------------------------------------- post stage
+def _rel_image(ref: FrameRef, out: Path) -> str:
+    path = os.path.abspath(ref.path)
+    try:
+        return os.path.relpath(path, os.path.abspath(out))
+    except ValueError:  # another drive on Windows
+        return path
+
+
+def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
+                model_info: ModelInfo) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]]]:
+    """Tracking, per-track scale and smoothing over the cached frames → one FramePoses per frame.
+
+    Also returns the NOCS pass-through fields per frame and, per frame, the cache index of
+    each written instance (instances are written sorted by track id).
+    """
+    cfg = prep.config
+    done = [r for r in prep.frames if manifest.is_done(r.index)]
+    cached = {r.index: _load_frame_cache(_cache_path(out, r.index), r.index) for r in done}
+    step = 4  # masks at 1/4 resolution are plenty for frame-to-frame overlap
+    inputs = []
+    for r in done:
+        c = cached[r.index]
+        masks = c.masks(step)
+        inputs.append([TrackInput(int(cid), c.bboxes[i], masks[i], float(c.scores[i]))
+                       for i, cid in enumerate(c.class_ids)])
+    ids = track_sequence(inputs, [r.index for r in done], cfg.tracker)
+
+    # Gather per-track observations in frame order.
+    tracks: dict[int, list[tuple[int, int]]] = {}
+    for r, frame_ids in zip(done, ids):
+        for i, tid in enumerate(frame_ids):
+            tracks.setdefault(tid, []).append((r.index, i))
+    poses_by_obs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float, dict]] = {}
+    for tid, obs in tracks.items():
+        c0 = cached[obs[0][0]]
+        cat_name = category(int(c0.class_ids[obs[0][1]])).name
+        d_frames = np.array([cached[f].d[i] for f, i in obs])
+        s_frames = np.array([cached[f].s_norm[i] for f, i in obs])
+        scale = track_scale(tid, cat_name, d_frames, s_frames, cfg.object_sizes, cfg.track_sizes)
+        R = np.array([cached[f].R[i] for f, i in obs])
+        t_norm = np.array([cached[f].t_norm[i] for f, i in obs])
+        if cfg.smooth_sigma > 0:
+            R, t_norm = smooth_track(np.array([f for f, _ in obs]), R, t_norm, cfg.smooth_sigma,
+                                     is_symmetric(cat_name))
+        for k, (f, i) in enumerate(obs):
+            info = {"d_frame": float(cached[f].d[i]), "scale_source": scale.source,
+                    "scale_spread": round(scale.spread, 6), "track_frames": scale.frames}
+            poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info)
+
+    frames_out: list[FramePoses] = []
+    extras: dict[int, dict] = {}
+    orders: dict[int, list[int]] = {}
+    failed = manifest.failed()
+    tracks_ids = dict(zip([r.index for r in done], ids))
+    for ref in prep.frames:
+        image = _rel_image(ref, out)
+        if ref.index not in cached:
+            try:
+                intr = prep.camera.for_frame(ref.name, ref.index)
+                K, w, h = intr.K, intr.width, intr.height
+            except ValueError:
+                K, (w, h) = np.eye(3), prep.frame_size
+            frames_out.append(FramePoses(ref.index, image, K, w, h, [], ref.video_frame,
+                                         extra={"status": "failed", "error": failed.get(ref.index, "not processed")}))
+            continue
+        c = cached[ref.index]
+        instances = []
+        order = sorted(range(len(tracks_ids[ref.index])), key=lambda i: tracks_ids[ref.index][i])
+        for i in order:
+            tid = tracks_ids[ref.index][i]
+            R, t_norm, s_norm, d, info = poses_by_obs[(ref.index, i)]
+            unc = {s: float(c.uncertainty[i, j]) for j, s in enumerate(c.streams) if np.isfinite(c.uncertainty[i, j])}
+            instances.append(PoseInstance(
+                track_id=tid, category=category(int(c.class_ids[i])).name, R=R, t_norm=t_norm, s_norm=s_norm,
+                d=d, score=float(np.clip(c.scores[i], 0.0, 1.0)), bbox=c.bboxes[i].astype(np.float64),
+                uncertainty=unc or None, source="model", model=model_info, extra=info))
+        orders[ref.index] = order
+        frames_out.append(FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], instances, ref.video_frame,
+                                     extra={"status": "done"}))
+        if prep.detections is not None:
+            extras[ref.index] = prep.detections.extras_for(ref)
+    return frames_out, len(tracks), extras, orders
+
+
+def write_exports(prep: PreparedRun, manifest: RunManifest, out: Path, frames_poses: list[FramePoses],
+                  extras: dict[int, dict]) -> None:
+    done = [fp for fp in frames_poses if manifest.is_done(fp.frame)]
+    refs = {r.index: r for r in prep.frames}
+    im_ids = {fp.frame: int(refs[fp.frame].name) if refs[fp.frame].name.isdigit() else fp.frame for fp in done}
+    times = {fp.frame: float((manifest.frame_record(fp.frame) or {}).get("seconds", -1.0)) for fp in done}
+    exports.write_bop_csv(out / "exports", done, im_ids, prep.config.bop_scene_id, times)
+    exports.write_nocs_results(out / "exports" / "nocs", done, {fp.frame: refs[fp.frame].name for fp in done},
+                               extras)
+
+
+def write_overlays(prep: PreparedRun, manifest: RunManifest, out: Path, frames_poses: list[FramePoses],
+                   orders: dict[int, list[int]]) -> None:
+    cfg = prep.config
+    refs = {r.index: r for r in prep.frames}
+    written: list[Path] = []
+    heat_range = None
+    if cfg.heatmap:
+        values = [inst.uncertainty_score() for fp in frames_poses for inst in fp.instances if inst.uncertainty]
+        heat_range = (float(np.min(values)), float(np.max(values))) if values else None
+    with FrameReader() as reader:
+        for fp in frames_poses:
+            if not manifest.is_done(fp.frame):
+                continue
+            ref = refs[fp.frame]
+            try:
+                rgb = reader.read(ref)
+            except FrameReadError:
+                continue
+            path = out / "overlays" / f"{ref.name}.png"
+            overlays.write_png(path, overlays.draw_frame(rgb, fp))
+            written.append(path)
+            if heat_range is not None:
+                cached = _load_frame_cache(_cache_path(out, fp.frame), fp.frame)
+                masks = cached.masks()
+                overlays.write_png(out / "heatmaps" / f"{ref.name}.png",
+                                   overlays.draw_heatmap(rgb, fp, [masks[j] for j in orders[fp.frame]], heat_range))
+    if cfg.video and written:
+        fps = cfg.fps or _source_fps(prep.frames) or 10.0
+        overlays.write_video(out / "overlay.mp4", written, fps)
+
+
+def _source_fps(frames: list[FrameRef]) -> float | None:
+    if frames and frames[0].video_frame is not None:
+        import cv2
+
+        cap = cv2.VideoCapture(frames[0].path)
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        cap.release()
+        return float(fps) if fps and fps > 0 else None
+    return None
