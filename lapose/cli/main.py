@@ -11,6 +11,7 @@ from lapose import __version__
 COMMAND_MODULES: tuple[str, ...] = (
     "lapose.cli.info",
     "lapose.cli.run",
+    "lapose.cli.metrics",
 )
 
 
