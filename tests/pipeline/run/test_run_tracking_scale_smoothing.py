@@ -1,0 +1,98 @@
+"""Tracking ids, per-track metric scale and symmetry-aware smoothing."""
+import numpy as np
+import pytest
+
+from lapose.geometry import closest_y_symmetric_rotation, geodesic_angle_deg, rot_x, rot_y, rot_z
+from pipeline.run.scale import KnownSize, parse_object_sizes, parse_track_sizes, track_scale
+from pipeline.run.smoothing import align_about_y, smooth_track
+from pipeline.run.tracking import TrackerConfig, TrackInput, track_sequence
+
+
+def _box(x, y, cid=1, w=20, h=20, score=1.0):
+    return TrackInput(cid, np.array([y, x, y + h, x + w]), None, score)
+
+
+def test_tracks_follow_moving_objects_and_categories():
+    frames = [[_box(10 + 3 * i, 10), _box(60 - 3 * i, 10, cid=6)] for i in range(6)]
+    frames[3] = list(reversed(frames[3]))  # detection order must not matter
+    ids = track_sequence(frames)
+    assert [sorted(f) for f in ids] == [[1, 2]] * 6
+    assert ids[0] == [1, 2] and ids[3] == [2, 1]
+
+
+def test_same_category_objects_crossing_keep_ids_by_overlap():
+    frames = [[_box(10 + 2 * i, 10), _box(60, 10 + 2 * i)] for i in range(5)]
+    ids = track_sequence(frames)
+    assert all(f == [1, 2] for f in ids)
+
+
+def test_gap_then_new_object():
+    cfg = TrackerConfig(min_iou=0.3, max_gap=2)
+    frames = [[_box(10, 10)], [], [], [_box(11, 10)], [], [], [], [_box(11, 10)], [_box(100, 80)]]
+    ids = track_sequence(frames, config=cfg)
+    assert ids[3] == [1]          # two missed frames: same track
+    assert ids[7] == [2]          # three missed frames: the track ended
+    assert ids[8] == [3]          # no overlap: new track
+
+
+def test_masks_are_used_when_present():
+    a = np.zeros((20, 20), bool)
+    a[:, :10] = True
+    b = np.zeros((20, 20), bool)
+    b[:, 10:] = True
+    box = np.array([0, 0, 20, 20])
+    frames = [[TrackInput(1, box, a), TrackInput(1, box, b)], [TrackInput(1, box, b), TrackInput(1, box, a)]]
+    assert track_sequence(frames) == [[1, 2], [2, 1]]  # identical boxes, told apart by masks
+
+
+def test_size_options_parse_and_reject():
+    sizes = parse_object_sizes(["mug=0.17", "Bottle.y=0.25"])
+    assert sizes["mug"] == KnownSize(0.17) and sizes["bottle"] == KnownSize(0.25, "y")
+    assert parse_track_sizes(["3.z=0.1"])[3] == KnownSize(0.1, "z")
+    for bad, msg in [(["cup=0.1"], "unknown category 'cup'"), (["mug"], "expected KEY=METRES"),
+                     (["mug=-1"], "positive"), (["mug.w=0.1"], "axis 'w'"), (["mug=abc"], "not a number"),
+                     (["mug=120"], "plausible"), (["mug=0.1", "mug=0.2"], "given twice")]:
+        with pytest.raises(ValueError, match=msg):
+            parse_object_sizes(bad)
+    with pytest.raises(ValueError, match="not a non-negative integer"):
+        parse_track_sizes(["a=0.1"])
+
+
+def test_track_scale_is_robust_and_honours_known_sizes():
+    d = np.array([0.20, 0.21, 0.19, 0.20, 2.0])  # one wild frame
+    s = np.tile([0.6, 0.7, 0.4], (5, 1))
+    scale = track_scale(1, "mug", d, s)
+    assert scale.d == pytest.approx(0.20) and scale.source == "scale_net"
+    by_cat = track_scale(1, "mug", d, s, object_sizes={"mug": KnownSize(0.07, "y")})
+    assert by_cat.d * by_cat.s_norm[1] == pytest.approx(0.07) and by_cat.source == "object_size"
+    by_track = track_scale(1, "mug", d, s, object_sizes={"mug": KnownSize(0.07)}, track_sizes={1: KnownSize(0.3)})
+    assert by_track.d * np.linalg.norm(by_track.s_norm) == pytest.approx(0.3) and by_track.source == "track_size"
+
+
+def test_align_about_y_matches_brute_force():
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        R_ref = rot_z(rng.uniform(-180, 180)) @ rot_x(rng.uniform(-90, 90)) @ rot_y(rng.uniform(-180, 180))
+        R = rot_x(rng.uniform(-20, 20)) @ R_ref @ rot_y(rng.uniform(-180, 180))
+        fast = align_about_y(R, R_ref)
+        brute = closest_y_symmetric_rotation(R, R_ref, steps=3600)
+        assert geodesic_angle_deg(fast, brute) < 0.2
+        assert np.allclose(fast[:, 1], R[:, 1])  # the symmetry axis is untouched
+
+
+def test_smoothing_reduces_jitter_and_respects_symmetry():
+    rng = np.random.default_rng(3)
+    n = 30
+    frames = np.arange(n)
+    base = rot_x(20.0) @ rot_z(10.0)
+    noisy_R = np.stack([rot_x(rng.normal(0, 3)) @ base @ rot_y(rng.uniform(-180, 180)) for _ in range(n)])
+    t = np.tile([0.1, 0.0, 5.0], (n, 1)) + rng.normal(0, 0.05, (n, 3))
+    R_s, t_s = smooth_track(frames, noisy_R, t, sigma=3.0, symmetric=True)
+    y_err = lambda Rs: np.degrees(np.arccos(np.clip(Rs[:, :, 1] @ base[:, 1], -1, 1)))  # noqa: E731
+    assert y_err(R_s).mean() < 0.5 * y_err(noisy_R).mean()
+    assert np.abs(t_s - [0.1, 0.0, 5.0]).mean() < 0.5 * np.abs(t - [0.1, 0.0, 5.0]).mean()
+    # without symmetry handling, random spins average into a wrong (tilted / degenerate) rotation
+    R_naive, _ = smooth_track(frames, noisy_R, t, sigma=3.0, symmetric=False)
+    assert y_err(R_naive).mean() > y_err(R_s).mean()
+    same_R, same_t = smooth_track(frames, noisy_R, t, sigma=0.0, symmetric=True)
+    assert np.array_equal(same_R, noisy_R) and np.array_equal(same_t, t)
