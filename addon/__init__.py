@@ -1,0 +1,464 @@
+"""LaPose Studio for Blender: AR preview of 9DoF poses over footage, pose correction, export.
+
+Reads ``poses.jsonl`` (schema in ``_lapose/formats/poses_schema.json``, copied from the LaPose
+Studio repository at build time together with the numpy-only geometry conventions), shows each
+tracked object as a scaled proxy over the footage through a camera that reproduces K exactly,
+lets people correct poses, and writes corrections and NOCS-layout training samples.
+
+No torch, no network, nothing written into the add-on folder.
+"""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
+                       PointerProperty, StringProperty)
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from . import blender_io as bio
+from . import export as exporter
+from . import preview, review
+
+PROXY_SHAPES = [("BOX", "Box", "A box of the predicted size in the category colour"),
+                ("MESH", "Category mesh", "A category proxy mesh stretched to the predicted size")]
+
+
+# --------------------------------------------------------------------------------------
+# Properties
+# --------------------------------------------------------------------------------------
+def _on_active_index(self, context):
+    if 0 <= self.active_index < len(self.items) and self.follow_selection:
+        review.focus_item(context, self.active_index)
+
+
+class LAPOSE_PG_review_item(bpy.types.PropertyGroup):
+    track_id: IntProperty(name="Track")
+    frame: IntProperty(name="Frame")
+    category: StringProperty(name="Category")
+    uncertainty: FloatProperty(name="σ²", description="Mean per-stream predicted σ² (−1: none)", default=-1.0)
+    verified: BoolProperty(name="Verified", description="A person accepted this pose")
+    corrected: BoolProperty(name="Corrected", description="A person changed this pose")
+
+
+class LAPOSE_PG_scene(bpy.types.PropertyGroup):
+    items: CollectionProperty(type=LAPOSE_PG_review_item)
+    active_index: IntProperty(default=-1, update=_on_active_index)
+    follow_selection: BoolProperty(name="Jump on click", default=True,
+                                   description="Clicking a row jumps to its frame and selects its proxy")
+    review_started: BoolProperty(default=False, options={"HIDDEN"})
+    known_size: FloatProperty(name="Known size", unit="LENGTH", default=0.1, min=1e-4, precision=4,
+                              description="Real size of the active track's object along the chosen dimension")
+    known_dimension: EnumProperty(name="Dimension", items=[("X", "Width (x)", ""), ("Y", "Height (y)", ""),
+                                                           ("Z", "Depth (z)", ""), ("DIAGONAL", "Diagonal", "")],
+                                  default="Y")
+    copy_before: IntProperty(name="Before", default=2, min=0)
+    copy_after: IntProperty(name="After", default=2, min=0)
+
+
+class LAPOSE_AddonPreferences(bpy.types.AddonPreferences):
+    bl_idname = __package__
+
+    preview_samples: IntProperty(name="Preview samples", default=16, min=1, max=4096)
+
+    def draw(self, context):
+        self.layout.prop(self, "preview_samples")
+
+
+# --------------------------------------------------------------------------------------
+# Operators
+# --------------------------------------------------------------------------------------
+class IMPORT_SCENE_OT_lapose_poses(bpy.types.Operator, ImportHelper):
+    """Import LaPose poses (.jsonl): matched camera, footage background, keyframed proxies"""
+
+    bl_idname = "import_scene.lapose_poses"
+    bl_label = "Import LaPose poses"
+    bl_options = {"REGISTER", "UNDO", "PRESET"}
+
+    filename_ext = ".jsonl"
+    filter_glob: StringProperty(default="*.jsonl", options={"HIDDEN"})
+    proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="BOX")
+    footage: BoolProperty(name="Footage", default=True, description="Load the frames as camera background")
+
+    def execute(self, context):
+        try:
+            summary = bio.import_poses(context.scene, self.filepath, self.proxy_shape, self.footage)
+        except (ValueError, FileNotFoundError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        review.rebuild_items(context.scene)
+        context.scene.lapose.review_started = False
+        self.report({"INFO"}, "LaPose: {frames} frames, {tracks} tracks ({created} new, {updated} updated, "
+                              "{removed} removed)".format(**summary))
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_export_poses(bpy.types.Operator, ExportHelper):
+    """Write the corrected poses as poses.jsonl (never over the imported file)"""
+
+    bl_idname = "lapose.export_poses"
+    bl_label = "Export LaPose poses"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".jsonl"
+    filter_glob: StringProperty(default="*.jsonl", options={"HIDDEN"})
+    overwrite: BoolProperty(name="Overwrite", default=False, description="Replace an existing file (not the input)")
+
+    @classmethod
+    def poll(cls, context):
+        return bio.find_root(context.scene) is not None
+
+    def execute(self, context):
+        try:
+            path = exporter.export_poses(context.scene, self.filepath, self.overwrite)
+        except (ValueError, FileExistsError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"LaPose: wrote {path}")
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_export_training(bpy.types.Operator):
+    """Render NOCS maps and masks of the reviewed proxies and write NOCS-layout training samples"""
+
+    bl_idname = "lapose.export_training"
+    bl_label = "Export training samples"
+    bl_options = {"REGISTER"}
+
+    directory: StringProperty(name="Dataset root", subtype="DIR_PATH")
+    only_reviewed: BoolProperty(name="Only reviewed frames", default=True,
+                                description="Export frames whose every instance is verified or corrected")
+    split: StringProperty(name="Split", default="train")
+    proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="MESH")
+
+    @classmethod
+    def poll(cls, context):
+        return bio.find_root(context.scene) is not None
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        if not self.directory:
+            self.report({"ERROR"}, "choose a dataset root folder")
+            return {"CANCELLED"}
+        try:
+            written = exporter.export_training(context.scene, self.directory, self.only_reviewed, self.split,
+                                               self.proxy_shape)
+        except (ValueError, FileNotFoundError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"LaPose: wrote {len(written)} training samples to {self.directory}")
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_render_preview(bpy.types.Operator):
+    """Render the AR preview (proxies over the footage) with Cycles on the CPU"""
+
+    bl_idname = "lapose.render_preview"
+    bl_label = "Render AR preview"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(name="Output", subtype="FILE_PATH",
+                             description="Folder for an image sequence, or the .mp4 file for a video")
+    kind: EnumProperty(name="Output", items=[("IMAGES", "Image sequence", ""), ("VIDEO", "Video (MP4)", "")])
+    samples: IntProperty(name="Samples", default=0, min=0, description="0: the add-on preference")
+    shadow_catcher: BoolProperty(name="Shadow catcher", default=False)
+    frame_start: IntProperty(name="Start", default=-1, description="−1: first imported frame")
+    frame_end: IntProperty(name="End", default=-1, description="−1: last imported frame")
+
+    @classmethod
+    def poll(cls, context):
+        return bio.find_root(context.scene) is not None
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        samples = self.samples
+        if samples <= 0:
+            prefs = context.preferences.addons.get(__package__)
+            samples = prefs.preferences.preview_samples if prefs else 16
+        try:
+            paths = preview.render_preview(context.scene, self.filepath, self.kind,
+                                           None if self.frame_start < 0 else self.frame_start,
+                                           None if self.frame_end < 0 else self.frame_end,
+                                           samples, self.shadow_catcher)
+        except (ValueError, RuntimeError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"LaPose: preview written ({len(paths)} file(s))")
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_next_uncertain(bpy.types.Operator):
+    """Jump to the next most uncertain unreviewed instance and select its proxy"""
+
+    bl_idname = "lapose.next_uncertain"
+    bl_label = "Next most uncertain"
+    bl_options = {"REGISTER", "UNDO"}
+
+    include_reviewed: BoolProperty(name="Include reviewed", default=False)
+
+    @classmethod
+    def poll(cls, context):
+        return len(context.scene.lapose.items) > 0
+
+    def execute(self, context):
+        idx = review.next_most_uncertain(context.scene, self.include_reviewed)
+        if idx < 0:
+            self.report({"INFO"}, "LaPose: every instance is reviewed")
+            return {"CANCELLED"}
+        review.focus_item(context, idx)
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_set_flag(bpy.types.Operator):
+    """Set the verified or corrected flag of the active proxy in the current frame"""
+
+    bl_idname = "lapose.set_flag"
+    bl_label = "Set review flag"
+    bl_options = {"REGISTER", "UNDO"}
+
+    flag: EnumProperty(items=[("VERIFIED", "Verified", ""), ("CORRECTED", "Corrected", "")], default="VERIFIED")
+    action: EnumProperty(items=[("SET", "Set", ""), ("CLEAR", "Clear", ""), ("TOGGLE", "Toggle", "")],
+                         default="TOGGLE")
+
+    def execute(self, context):
+        obj, track = review.active_track(context)
+        if obj is None:
+            self.report({"ERROR"}, "select a LaPose proxy")
+            return {"CANCELLED"}
+        _, item = review.find_item(context.scene, track, context.scene.frame_current)
+        if item is None:
+            self.report({"ERROR"}, f"track {track} has no instance in frame {context.scene.frame_current}")
+            return {"CANCELLED"}
+        attr = self.flag.lower()
+        value = {"SET": True, "CLEAR": False, "TOGGLE": not getattr(item, attr)}[self.action]
+        setattr(item, attr, value)
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_nudge(bpy.types.Operator):
+    """Nudge the active proxy: translate along camera axes or rotate about its own axes"""
+
+    bl_idname = "lapose.nudge"
+    bl_label = "Nudge pose"
+    bl_options = {"REGISTER", "UNDO"}
+
+    mode: EnumProperty(items=[("TRANSLATE", "Translate", ""), ("ROTATE", "Rotate", "")], default="TRANSLATE")
+    axis: EnumProperty(items=[("X", "X", ""), ("Y", "Y", ""), ("Z", "Z", "")], default="X")
+    direction: IntProperty(default=1, min=-1, max=1)
+    coarse: BoolProperty(name="Coarse", default=False,
+                         description="Coarse step (1 cm / 15°) instead of fine (1 mm / 1°)")
+
+    def execute(self, context):
+        obj, _ = review.active_track(context)
+        if obj is None:
+            self.report({"ERROR"}, "select a LaPose proxy")
+            return {"CANCELLED"}
+        try:
+            moved = review.nudge(context.scene, obj, context.scene.frame_current, self.mode, self.axis,
+                                 self.direction, self.coarse)
+        except ValueError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if not moved:
+            self.report({"WARNING"}, "rotation about the symmetry axis is locked for this category")
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_key_pose(bpy.types.Operator):
+    """Keep the active proxy's current transform (after a gizmo edit) for this frame, marked corrected"""
+
+    bl_idname = "lapose.key_pose"
+    bl_label = "Key corrected pose"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj, _ = review.active_track(context)
+        if obj is None:
+            self.report({"ERROR"}, "select a LaPose proxy")
+            return {"CANCELLED"}
+        try:
+            review.key_current(context.scene, obj, context.scene.frame_current)
+        except ValueError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_set_track_size(bpy.types.Operator):
+    """Rescale the active track to a known real size: t and size change together on every frame"""
+
+    bl_idname = "lapose.set_track_size"
+    bl_label = "Set known size"
+    bl_options = {"REGISTER", "UNDO"}
+
+    size: FloatProperty(name="Size", unit="LENGTH", default=0.0, min=0.0, precision=4,
+                        description="Known size in metres (0: use the panel value)")
+    dimension: EnumProperty(items=[("X", "Width (x)", ""), ("Y", "Height (y)", ""), ("Z", "Depth (z)", ""),
+                                   ("DIAGONAL", "Diagonal", ""), ("PANEL", "Panel setting", "")], default="PANEL")
+
+    def execute(self, context):
+        obj, _ = review.active_track(context)
+        if obj is None:
+            self.report({"ERROR"}, "select a LaPose proxy")
+            return {"CANCELLED"}
+        settings = context.scene.lapose
+        size = self.size if self.size > 0 else settings.known_size
+        dim = settings.known_dimension if self.dimension == "PANEL" else self.dimension
+        try:
+            d = review.set_track_size(context.scene, obj, size, dim)
+        except ValueError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"LaPose: track metric scale d = {d:.4f} m")
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_copy_pose(bpy.types.Operator):
+    """Copy the active proxy's pose in this frame to its neighbouring frames"""
+
+    bl_idname = "lapose.copy_pose"
+    bl_label = "Copy pose to neighbours"
+    bl_options = {"REGISTER", "UNDO"}
+
+    before: IntProperty(name="Before", default=-1, min=-1, description="−1: the panel value")
+    after: IntProperty(name="After", default=-1, min=-1, description="−1: the panel value")
+
+    def execute(self, context):
+        obj, _ = review.active_track(context)
+        if obj is None:
+            self.report({"ERROR"}, "select a LaPose proxy")
+            return {"CANCELLED"}
+        s = context.scene.lapose
+        before = s.copy_before if self.before < 0 else self.before
+        after = s.copy_after if self.after < 0 else self.after
+        try:
+            changed = review.copy_pose(context.scene, obj, context.scene.frame_current, before, after)
+        except ValueError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"LaPose: pose copied to {len(changed)} frame(s)")
+        return {"FINISHED"}
+
+
+# --------------------------------------------------------------------------------------
+# UI
+# --------------------------------------------------------------------------------------
+class LAPOSE_UL_review(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.label(text=f"{item.frame:>5}  #{item.track_id} {item.category}")
+        row.label(text="—" if item.uncertainty < 0 else f"{item.uncertainty:.2e}")
+        row.prop(item, "verified", text="", icon="CHECKMARK", emboss=False)
+        row.prop(item, "corrected", text="", icon="GREASEPENCIL", emboss=False)
+
+
+class LAPOSE_PT_review(bpy.types.Panel):
+    bl_label = "LaPose review"
+    bl_idname = "LAPOSE_PT_review"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "LaPose"
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.lapose
+        if bio.find_root(context.scene) is None:
+            layout.operator(IMPORT_SCENE_OT_lapose_poses.bl_idname, icon="IMPORT")
+            return
+        layout.template_list("LAPOSE_UL_review", "", s, "items", s, "active_index", rows=8)
+        layout.prop(s, "follow_selection")
+        layout.operator(LAPOSE_OT_next_uncertain.bl_idname, icon="VIEWZOOM")
+        row = layout.row(align=True)
+        row.operator(LAPOSE_OT_set_flag.bl_idname, text="Verified", icon="CHECKMARK").flag = "VERIFIED"
+        row.operator(LAPOSE_OT_key_pose.bl_idname, text="Key edit", icon="KEYINGSET")
+        box = layout.box()
+        box.label(text="Nudge (Shift: coarse)")
+        for mode in ("TRANSLATE", "ROTATE"):
+            row = box.row(align=True)
+            for axis in "XYZ":
+                for direction, sign in ((-1, "−"), (1, "+")):
+                    op = row.operator(LAPOSE_OT_nudge.bl_idname, text=f"{'T' if mode == 'TRANSLATE' else 'R'}{axis}{sign}")
+                    op.mode, op.axis, op.direction = mode, axis, direction
+        box = layout.box()
+        box.label(text="Metric scale of the active track")
+        row = box.row(align=True)
+        row.prop(s, "known_size")
+        row.prop(s, "known_dimension", text="")
+        box.operator(LAPOSE_OT_set_track_size.bl_idname)
+        row = layout.row(align=True)
+        row.prop(s, "copy_before")
+        row.prop(s, "copy_after")
+        layout.operator(LAPOSE_OT_copy_pose.bl_idname, icon="DUPLICATE")
+        layout.separator()
+        layout.operator(LAPOSE_OT_render_preview.bl_idname, icon="RENDER_ANIMATION")
+        layout.operator(LAPOSE_OT_export_poses.bl_idname, icon="EXPORT")
+        layout.operator(LAPOSE_OT_export_training.bl_idname, icon="OUTLINER_COLLECTION")
+
+
+def menu_import(self, context):
+    self.layout.operator(IMPORT_SCENE_OT_lapose_poses.bl_idname, text="LaPose poses (.jsonl)")
+
+
+def menu_export(self, context):
+    self.layout.operator(LAPOSE_OT_export_poses.bl_idname, text="LaPose poses (.jsonl)")
+
+
+CLASSES = (
+    LAPOSE_PG_review_item, LAPOSE_PG_scene, LAPOSE_AddonPreferences,
+    IMPORT_SCENE_OT_lapose_poses, LAPOSE_OT_export_poses, LAPOSE_OT_export_training,
+    LAPOSE_OT_render_preview, LAPOSE_OT_next_uncertain, LAPOSE_OT_set_flag, LAPOSE_OT_nudge,
+    LAPOSE_OT_key_pose, LAPOSE_OT_set_track_size, LAPOSE_OT_copy_pose, LAPOSE_UL_review, LAPOSE_PT_review,
+)
+
+#: (operator, key, modifiers, properties): Alt+arrows nudge, Ctrl+Alt+arrows rotate, Shift = coarse.
+HOTKEYS = []
+for _coarse in (False, True):
+    for _key, _axis, _dir in (("LEFT_ARROW", "X", -1), ("RIGHT_ARROW", "X", 1), ("UP_ARROW", "Y", -1),
+                              ("DOWN_ARROW", "Y", 1), ("PAGE_UP", "Z", 1), ("PAGE_DOWN", "Z", -1)):
+        HOTKEYS.append((LAPOSE_OT_nudge.bl_idname, _key, {"alt": True, "shift": _coarse},
+                        {"mode": "TRANSLATE", "axis": _axis, "direction": _dir, "coarse": _coarse}))
+        HOTKEYS.append((LAPOSE_OT_nudge.bl_idname, _key, {"alt": True, "ctrl": True, "shift": _coarse},
+                        {"mode": "ROTATE", "axis": {"X": "Y", "Y": "X", "Z": "Z"}[_axis], "direction": _dir,
+                         "coarse": _coarse}))
+HOTKEYS.append((LAPOSE_OT_next_uncertain.bl_idname, "N", {"alt": True}, {}))
+HOTKEYS.append((LAPOSE_OT_set_flag.bl_idname, "V", {"alt": True}, {"flag": "VERIFIED"}))
+HOTKEYS.append((LAPOSE_OT_key_pose.bl_idname, "K", {"alt": True}, {}))
+
+_keymap_items: list = []  # (keymap, item) pairs registered by this add-on, removed on unregister
+
+
+def _register_keymaps() -> None:
+    kc = bpy.context.window_manager.keyconfigs.addon if bpy.context.window_manager else None
+    if kc is None:  # background mode has no add-on key configuration
+        return
+    km = kc.keymaps.new(name="3D View", space_type="VIEW_3D")
+    for idname, key, mods, props in HOTKEYS:
+        kmi = km.keymap_items.new(idname, key, "PRESS", **mods)
+        for name, value in props.items():
+            setattr(kmi.properties, name, value)
+        _keymap_items.append((km, kmi))
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.lapose = PointerProperty(type=LAPOSE_PG_scene)
+    bpy.types.TOPBAR_MT_file_import.append(menu_import)
+    bpy.types.TOPBAR_MT_file_export.append(menu_export)
+    _register_keymaps()
+
+
+def unregister():
+    for km, kmi in _keymap_items:
+        km.keymap_items.remove(kmi)
+    _keymap_items.clear()
+    bpy.types.TOPBAR_MT_file_export.remove(menu_export)
+    bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    del bpy.types.Scene.lapose
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

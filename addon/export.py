@@ -1,0 +1,335 @@
+"""Export: corrected poses back to poses.jsonl (same schema), and NOCS-layout training samples."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from . import blender_io as bio
+from . import review
+from ._lapose.categories import category as category_info
+from ._lapose.formats import poses as poses_format
+from ._lapose.geometry import Intrinsics, mask_to_bbox
+
+#: A keyed pose within these tolerances of the stored original counts as unchanged; F-curves hold
+#: float32, so an untouched pose comes back with ~1e-7 noise, a human edit moves ≥ 1 mm / 1°.
+UNCHANGED_ROTATION_TOL = 1e-5
+UNCHANGED_TRANSLATION_TOL = 1e-5  # metres
+
+
+def _same(a, b, tol) -> bool:
+    return bool(np.abs(np.asarray(a) - np.asarray(b)).max() <= tol)
+
+
+def corrected_instances(scene, frame: int) -> list[poses_format.PoseInstance]:
+    """The instances of ``frame`` as they stand in the scene (edits, flags and scale applied)."""
+    cam = bio.lapose_camera(scene)
+    out = []
+    for track_id, obj in sorted(bio.proxies(scene).items()):
+        data = bio.frames_data(obj)
+        if frame not in data:
+            continue
+        orig = poses_format.PoseInstance.from_json(data[frame]["orig"])
+        d = data[frame]["d"]
+        R, t, size = bio.current_pose(obj, cam, frame)
+        _, item = review.find_item(scene, track_id, frame)
+        verified = bool(item.verified) if item is not None else orig.verified
+        flagged = bool(item.corrected) if item is not None else orig.corrected
+        if review.symmetric_track(obj):
+            R = review.lock_symmetry_twist(R, orig.R)
+        changed = not (_same(R, orig.R, UNCHANGED_ROTATION_TOL) and _same(t, orig.t, UNCHANGED_TRANSLATION_TOL)
+                       and _same(size, orig.size, UNCHANGED_TRANSLATION_TOL) and d == orig.d)
+        if changed:
+            # Re-orthonormalise (float32 keys) so the record passes the rotation check exactly.
+            u, _, vt = np.linalg.svd(R)
+            R = u @ vt
+            inst = poses_format.PoseInstance(
+                track_id=track_id, category=orig.category, R=R, t_norm=t / d, s_norm=size / d, d=d,
+                score=orig.score, bbox=orig.bbox, uncertainty=orig.uncertainty, source="human",
+                model=orig.model, verified=verified, corrected=True, handle_visible=orig.handle_visible,
+                extra=orig.extra)
+        else:
+            inst = orig
+            inst.verified, inst.corrected = verified, flagged or orig.corrected
+            if verified or inst.corrected:
+                inst.source = "human" if orig.source != "gt" else "gt"
+        out.append(inst)
+    return out
+
+
+def export_poses(scene, filepath: str, overwrite: bool = False) -> Path:
+    """Write the scene's poses to ``filepath`` (never the imported file itself).
+
+    Unchanged instances keep their exact original values; edited ones get source ``human`` and
+    ``corrected``; model provenance (``model``, ``score``, ``uncertainty``) is kept.  Relative image
+    paths are rewritten relative to the new file's folder so the frame provenance stays valid.
+    """
+    target = Path(os.path.abspath(bpy.path.abspath(filepath)))
+    src = bio.source_path(scene)
+    if src and os.path.exists(src) and target.exists() and os.path.samefile(src, target):
+        raise ValueError(f"refusing to overwrite the imported poses file {target}; choose another name")
+    if src and os.path.abspath(src) == str(target):
+        raise ValueError(f"refusing to overwrite the imported poses file {target}; choose another name")
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} exists; enable overwrite or choose another name")
+    frames = []
+    src_dir = Path(src).parent if src else target.parent
+    for rec in bio.frame_records(scene):
+        image = rec["image"]
+        if not os.path.isabs(image):
+            absolute = os.path.normpath(src_dir / image)
+            try:
+                image = os.path.relpath(absolute, target.parent)
+            except ValueError:  # different drive on Windows
+                image = absolute
+        frames.append(poses_format.FramePoses(
+            frame=rec["frame"], image=image, K=rec["K"], width=rec["width"], height=rec["height"],
+            instances=corrected_instances(scene, rec["frame"]), video_frame=rec.get("video_frame"),
+            extra=rec.get("extra")))
+    return poses_format.write_poses(target, frames, overwrite=True)
+
+
+# --------------------------------------------------------------------------------------
+# Training samples in the NOCS layout
+# --------------------------------------------------------------------------------------
+def _nocs_material() -> bpy.types.Material:
+    """Emission of the mesh's local coordinates + 0.5 (its vertices are NOCS coordinates)."""
+    mat = bpy.data.materials.get("LaPose NOCS")
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new("LaPose NOCS")
+    mat[bio.TAG] = "nocs_material"
+    mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    nodes.clear()
+    coords = nodes.new("ShaderNodeTexCoord")
+    add = nodes.new("ShaderNodeVectorMath")
+    add.operation = "ADD"
+    add.inputs[1].default_value = (0.5, 0.5, 0.5)
+    emit = nodes.new("ShaderNodeEmission")
+    out = nodes.new("ShaderNodeOutputMaterial")
+    links.new(coords.outputs["Object"], add.inputs[0])
+    links.new(add.outputs["Vector"], emit.inputs["Color"])
+    links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    return mat
+
+
+def _id_depth_material() -> bpy.types.Material:
+    """Emission (instance id, camera z-depth in metres, 0) read from the object's custom property."""
+    mat = bpy.data.materials.get("LaPose ID Depth")
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new("LaPose ID Depth")
+    mat[bio.TAG] = "id_material"
+    mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    nodes.clear()
+    attr = nodes.new("ShaderNodeAttribute")
+    attr.attribute_type = "OBJECT"
+    attr.attribute_name = "lapose_inst_id"
+    cam = nodes.new("ShaderNodeCameraData")
+    comb = nodes.new("ShaderNodeCombineXYZ")
+    emit = nodes.new("ShaderNodeEmission")
+    out = nodes.new("ShaderNodeOutputMaterial")
+    links.new(attr.outputs["Fac"], comb.inputs["X"])
+    links.new(cam.outputs["View Z Depth"], comb.inputs["Y"])
+    links.new(comb.outputs["Vector"], emit.inputs["Color"])
+    links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    return mat
+
+
+def _data_scene(src_scene, intr: Intrinsics) -> bpy.types.Scene:
+    scene = bpy.data.scenes.new("LaPose NOCS render")
+    scene[bio.TAG] = "nocs_scene"
+    cam = bpy.data.objects.new("LaPose NOCS camera", bpy.data.cameras.new("LaPose NOCS camera"))
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    bio.apply_intrinsics(scene, cam.data, intr)
+    cam.matrix_world = bio.lapose_camera(src_scene).matrix_world.copy()
+    r = scene.render
+    r.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = 1
+    scene.cycles.max_bounces = 0
+    scene.cycles.filter_width = 0.01      # every sample at the pixel centre: exact data, no blending
+    scene.cycles.use_denoising = False
+    scene.cycles.use_adaptive_sampling = False
+    r.film_transparent = True
+    r.use_compositing = False
+    r.use_sequencer = False
+    scene.view_settings.view_transform = "Raw"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    world = bpy.data.worlds.new("LaPose NOCS world")
+    world.color = (0, 0, 0)
+    scene.world = world
+    settings = r.image_settings
+    if hasattr(settings, "media_type"):
+        settings.media_type = "IMAGE"
+    settings.file_format = "OPEN_EXR"
+    settings.color_mode = "RGBA"
+    settings.color_depth = "32"
+    return scene
+
+
+def _render_exr(scene, path: str) -> np.ndarray:
+    """Render ``scene`` to an EXR at ``path`` and return its (H, W, 4) float pixels, top row first."""
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True, scene=scene.name)
+    img = bpy.data.images.load(path, check_existing=False)
+    try:
+        w, h = img.size
+        px = np.empty(w * h * 4, dtype=np.float32)
+        img.pixels.foreach_get(px)
+    finally:
+        bpy.data.images.remove(img)
+    return px.reshape(h, w, 4)[::-1].astype(np.float64)
+
+
+def _read_footage_rgb(path: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an 8-bit footage image, read through Blender (no colour transform)."""
+    img = bpy.data.images.load(path, check_existing=False)
+    try:
+        img.colorspace_settings.name = "Non-Color" if img.is_float else img.colorspace_settings.name
+        w, h = img.size
+        px = np.empty(w * h * 4, dtype=np.float32)
+        img.pixels.foreach_get(px)
+    finally:
+        bpy.data.images.remove(img)
+    return np.clip(np.rint(px.reshape(h, w, 4)[::-1, :, :3] * 255.0), 0, 255).astype(np.uint8)
+
+
+def export_training(scene, directory: str, only_reviewed: bool = True, split: str = "train",
+                    shape: str = "MESH") -> list[str]:
+    """Write NOCS-layout samples (color, coord, mask, depth, meta, label) for reviewed frames.
+
+    A frame is exported when every instance in it is verified or corrected (``only_reviewed``), so
+    no object in a training image goes unlabelled.  Each instance's NOCS map and mask are rendered
+    with Cycles on the CPU from the category proxy mesh (NOCS-normalised as the generator's
+    shapes), stretched to the instance's normalised size, at its corrected pose.  Depth is the
+    proxies' z-depth (metres), 0 elsewhere.  Returns the written image prefixes (root-relative).
+    """
+    from ._lapose.formats import nocs_dataset as layout
+    from ._lapose.formats import png
+
+    root = Path(os.path.abspath(bpy.path.abspath(directory)))
+    src = bio.source_path(scene)
+    records = bio.frame_records(scene)
+    spec = bio.footage(scene)
+    if spec is not None and spec["kind"] == "MOVIE":
+        raise ValueError("training export needs image footage (a folder of frames); this import uses a movie")
+    rec0 = records[0]
+    intr = Intrinsics.from_K(np.asarray(rec0["K"]), rec0["width"], rec0["height"])
+    data_scene = _data_scene(scene, intr)
+    nocs_mat, id_mat = _nocs_material(), _id_depth_material()
+    written = []
+    tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
+    try:
+        for rec in records:
+            frame = rec["frame"]
+            insts = corrected_instances(scene, frame)
+            if not insts:
+                continue
+            if only_reviewed and not all(i.verified or i.corrected for i in insts):
+                continue
+            image_path = Path(rec["image"])
+            if not image_path.is_absolute():
+                image_path = Path(src).parent / image_path
+            if not image_path.exists():
+                raise FileNotFoundError(f"frame {frame}: footage image {image_path} not found")
+            objs = []
+            for k, inst in enumerate(insts):
+                vertices, faces = _proxy_geometry(inst.category, shape)
+                extent = 2.0 * np.abs(vertices).max(axis=0)
+                nocs_vertices = vertices * (inst.s_norm / extent)   # NOCS coords of the stretched proxy
+                mesh = _mesh(f"nocs {frame} {k}", nocs_vertices, faces)
+                obj = bpy.data.objects.new(mesh.name, mesh)
+                obj["lapose_inst_id"] = float(k + 1) / 255.0 * 255.0   # id as a float, exact
+                obj.matrix_world = _cv_pose_to_world(scene, inst.R, inst.t, inst.d)
+                data_scene.collection.objects.link(obj)
+                objs.append((obj, mesh))
+            for obj, mesh in objs:
+                mesh.materials.clear()
+                mesh.materials.append(nocs_mat)
+            nocs_px = _render_exr(data_scene, os.path.join(tmp, "nocs.exr"))
+            for obj, mesh in objs:
+                mesh.materials.clear()
+                mesh.materials.append(id_mat)
+            id_px = _render_exr(data_scene, os.path.join(tmp, "id.exr"))
+            for obj, mesh in objs:
+                bpy.data.objects.remove(obj)
+                bpy.data.meshes.remove(mesh)
+            hit = id_px[..., 3] > 0.5
+            ids = np.where(hit, np.rint(id_px[..., 0]), layout.BACKGROUND_ID).astype(np.int64)
+            depth = np.where(hit, id_px[..., 1], 0.0)
+            nocs = nocs_px[..., :3] - 0.5
+            mask = ids.astype(np.uint8)
+            prefix_rel = f"{split}/{frame:06d}"
+            prefix = root / prefix_rel
+            prefix.parent.mkdir(parents=True, exist_ok=True)
+            files = layout.image_files(prefix)
+            layout.atomic_write_bytes(files["color"], png.encode_png(_read_footage_rgb(str(image_path))))
+            layout.atomic_write_bytes(files["coord"], png.encode_png(
+                layout.encode_coord_png(nocs, mask != layout.BACKGROUND_ID)))
+            layout.atomic_write_bytes(files["mask"], png.encode_png(mask))
+            layout.atomic_write_bytes(files["depth"], png.encode_png(layout.depth_to_mm(depth)))
+            kept = [(k + 1, inst) for k, inst in enumerate(insts) if (ids == k + 1).any()]
+            layout.write_meta(files["meta"], [layout.MetaRow(k, category_info(i.category).class_id,
+                                                             f"lapose_proxy_{i.category}") for k, i in kept])
+            boxes = [mask_to_bbox(ids == k) for k, _ in kept]
+            label = layout.make_label(
+                class_ids=[category_info(i.category).class_id for _, i in kept],
+                instance_ids=[k for k, _ in kept],
+                model_list=[f"lapose_proxy_{i.category}" for _, i in kept],
+                bboxes=np.asarray(boxes, dtype=np.int64).reshape(len(kept), 4),
+                scales=[i.d for _, i in kept], rotations=[i.R for _, i in kept],
+                translations=[i.t for _, i in kept],
+                handle_visibility=[int(i.handle_visible is not False) for _, i in kept],
+                sizes=[i.s_norm for _, i in kept])
+            layout.write_label(files["label"], label)
+            written.append(prefix_rel)
+        if written:
+            layout.write_camera(root / layout.CAMERA_FILE, intr)
+            listed = layout.list_file(root, split)
+            previous = layout.read_list(listed) if os.path.exists(listed) else []
+            layout.write_list(listed, sorted(set(previous) | set(written)))
+    finally:
+        for obj in list(data_scene.objects):
+            bpy.data.objects.remove(obj)
+        bpy.data.scenes.remove(data_scene)
+        for name in os.listdir(tmp):
+            os.unlink(os.path.join(tmp, name))
+        os.rmdir(tmp)
+    return written
+
+
+def _proxy_geometry(category: str, shape: str):
+    from . import proxy_meshes
+    return proxy_meshes.category_mesh(category) if shape == "MESH" else proxy_meshes.unit_box()
+
+
+def _mesh(name, vertices, faces) -> bpy.types.Mesh:
+    mesh = bpy.data.meshes.new(name)
+    v = np.asarray(vertices, dtype=np.float32)
+    f = np.asarray(faces, dtype=np.int32)
+    mesh.vertices.add(len(v))
+    mesh.vertices.foreach_set("co", v.ravel())
+    mesh.loops.add(f.size)
+    mesh.loops.foreach_set("vertex_index", f.ravel())
+    mesh.polygons.add(len(f))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
+    mesh.update(calc_edges=True)
+    return mesh
+
+
+def _cv_pose_to_world(scene, R, t, d):
+    from mathutils import Matrix
+    T_world_cv = bio.camera_T_world_cv(bio.lapose_camera(scene))
+    T = np.eye(4)
+    T[:3, :3] = d * np.asarray(R)
+    T[:3, 3] = t
+    return Matrix((T_world_cv @ T).tolist())

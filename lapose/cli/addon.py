@@ -1,0 +1,195 @@
+"""``lapose addon build``: assemble the Blender extension and build its zip with Blender's own tool.
+
+The staging folder ``OUT/lapose_studio/`` gets the manifest (``blender_manifest.toml``), the
+add-on code (``addon/``) and, under ``_lapose/``, copies of the numpy-only modules the add-on
+imports relatively (``lapose/geometry``, ``lapose/categories.py``, ``lapose/formats/{poses.py,
+poses_schema.json, png.py, nocs_dataset.py}``): one source of truth, copied at build time.
+The category proxy meshes are taken from the data generator's shape library
+(``pipeline.synth.shapes``) when it is importable and stored as ``proxy_meshes.npz``.
+Then Blender's ``extension build`` and ``extension validate`` run from the installed ``bpy``
+module (``bl_pkg/cli/blender_ext.py``, a standalone script).
+"""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from lapose.cli.main import CommandError
+
+EXTENSION_DIR = "lapose_studio"
+VENDOR_DIR = "_lapose"
+#: Files and folders of the lapose package the add-on ships (relative to the package folder).
+VENDORED = ("categories.py", "geometry", "formats/poses.py", "formats/poses_schema.json", "formats/png.py",
+            "formats/nocs_dataset.py")
+#: Top-level imports allowed in shipped code (Blender's Python has the stdlib and numpy).
+ALLOWED_IMPORTS = {"bpy", "bpy_extras", "mathutils", "numpy", "addon_utils", "__future__"}
+STAGING_MARKER = ".lapose-staging"
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """Paths produced by :func:`build_extension`."""
+
+    staging: Path
+    zip_path: Path
+    proxy_meshes: str  # 'generator' or 'built-in'
+
+
+def repo_root() -> Path:
+    """The source checkout holding ``addon/`` and ``blender_manifest.toml``."""
+    import lapose
+
+    root = Path(lapose.__file__).resolve().parent.parent
+    if not (root / "addon" / "__init__.py").is_file() or not (root / "blender_manifest.toml").is_file():
+        raise CommandError(f"{root} is not a LaPose Studio source checkout (needs addon/ and blender_manifest.toml)")
+    return root
+
+
+def blender_ext_script() -> tuple[Path, Path]:
+    """(blender_ext.py, tags.py) of the installed bpy module, found without importing bpy."""
+    spec = importlib.util.find_spec("bpy")
+    if spec is None or not spec.submodule_search_locations:
+        raise CommandError("the bpy module is not installed: `pip install -c constraints.txt bpy` "
+                           "(needed for Blender's extension build)")
+    base = Path(list(spec.submodule_search_locations)[0])
+    scripts = sorted(base.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    if not scripts:
+        raise CommandError(f"Blender's extension tool (bl_pkg/cli/blender_ext.py) not found under {base}")
+    script = scripts[-1]
+    tags = script.parents[3] / "modules" / "_bpy_internal" / "extensions" / "tags.py"
+    return script, tags
+
+
+def _stdlib_names() -> set[str]:
+    return set(getattr(sys, "stdlib_module_names", ()))
+
+
+def check_imports(folder: Path) -> list[str]:
+    """Module-level absolute imports in ``folder``'s .py files that Blender could not satisfy."""
+    allowed = ALLOWED_IMPORTS | _stdlib_names()
+    problems = []
+    for path in sorted(folder.rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in tree.body:  # module level only: lazy imports inside functions are fine
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            for name in names:
+                if name.split(".")[0] not in allowed:
+                    problems.append(f"{path.relative_to(folder)}: imports {name}")
+    return problems
+
+
+def _copy(src: Path, dst: Path) -> None:
+    if src.is_dir():
+        shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    else:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
+
+
+def write_proxy_meshes(path: Path) -> bool:
+    """Store one generator shape per category (vertices, faces, normalised size) as ``.npz``.
+
+    Returns False when the generator's shape library is not importable (the add-on then uses
+    its built-in proxy shapes).
+    """
+    try:
+        from pipeline.synth import shapes
+    except Exception:  # noqa: BLE001 - trimesh or the generator missing: fall back, report it
+        return False
+    import numpy as np
+
+    from lapose.categories import CATEGORIES
+
+    arrays = {}
+    for name in CATEGORIES:
+        shape = shapes.make_shape(name, "test", 0)
+        mesh = shape.mesh()
+        arrays[f"{name}_vertices"] = np.asarray(mesh.vertices, dtype=np.float64)
+        arrays[f"{name}_faces"] = np.asarray(mesh.faces, dtype=np.int64)
+        arrays[f"{name}_size"] = np.asarray(shape.size, dtype=np.float64)
+        arrays[f"{name}_shape_id"] = np.array(shape.shape_id)
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    return True
+
+
+def stage_extension(out: Path) -> tuple[Path, str]:
+    """Assemble the extension source folder under ``out``; returns (folder, proxy mesh origin)."""
+    root = repo_root()
+    staging = out / EXTENSION_DIR
+    if staging.exists():
+        if not (staging / STAGING_MARKER).exists():
+            raise CommandError(f"{staging} exists and was not made by `lapose addon build`; choose another --out")
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    (staging / STAGING_MARKER).write_text("staging folder of lapose addon build\n")
+    for path in sorted((root / "addon").iterdir()):
+        if path.name == "__pycache__" or path.name.startswith("."):
+            continue
+        _copy(path, staging / path.name)
+    shutil.copy2(root / "blender_manifest.toml", staging / "blender_manifest.toml")
+    package = root / "lapose"
+    vendor = staging / VENDOR_DIR
+    for rel in VENDORED:
+        if (package / rel).exists():
+            _copy(package / rel, vendor / rel)
+    (vendor / "__init__.py").write_text(
+        '"""numpy-only modules of LaPose Studio, copied here by `lapose addon build` (do not edit)."""\n')
+    (vendor / "formats" / "__init__.py").write_text('"""Copied file-format modules (see lapose.formats)."""\n')
+    problems = check_imports(staging)
+    if problems:
+        raise CommandError("the add-on would import modules Blender lacks: " + "; ".join(problems))
+    origin = "generator" if write_proxy_meshes(staging / "proxy_meshes.npz") else "built-in"
+    return staging, origin
+
+
+def _run_blender_ext(args: list[str]) -> str:
+    script, tags = blender_ext_script()
+    cmd = [sys.executable, str(script), *args, "--valid-tags", str(tags)] if args[0] == "build" else \
+        [sys.executable, str(script), *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        raise CommandError(f"Blender extension {args[0]} failed:\n{proc.stdout}{proc.stderr}")
+    return proc.stdout
+
+
+def build_extension(out: str | os.PathLike, validate: bool = True) -> BuildResult:
+    """Stage, build (and validate) the extension zip in ``out``."""
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    staging, origin = stage_extension(out)
+    manifest = tomllib.loads((staging / "blender_manifest.toml").read_text(encoding="utf-8"))
+    zip_path = out / f"{manifest['id']}-{manifest['version']}.zip"
+    _run_blender_ext(["build", "--source-dir", str(staging), "--output-filepath", str(zip_path)])
+    if validate:
+        _run_blender_ext(["validate", str(zip_path)])
+    return BuildResult(staging, zip_path, origin)
+
+
+def _cmd_build(args) -> int:
+    result = build_extension(args.out, validate=not args.no_validate)
+    print(f"staging: {result.staging}")
+    print(f"proxy meshes: {result.proxy_meshes}")
+    print(f"extension: {result.zip_path}{'' if args.no_validate else ' (validated)'}")
+    return 0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("addon", help="Blender extension tools",
+                                   description="Build the LaPose Studio Blender extension.")
+    sub = parser.add_subparsers(dest="addon_command", metavar="ACTION")
+    build = sub.add_parser("build", help="build the installable extension zip with Blender's extension tool")
+    build.add_argument("--out", required=True, help="output folder (gets lapose_studio/ and the .zip)")
+    build.add_argument("--no-validate", action="store_true", help="skip `extension validate` of the zip")
+    build.set_defaults(func=_cmd_build)
