@@ -10,6 +10,7 @@ from lapose import __version__
 #: Sub-command modules, in the order they appear in ``lapose --help``.
 COMMAND_MODULES: tuple[str, ...] = (
     "lapose.cli.info",
+    "lapose.cli.data",
     "lapose.cli.addon",
     "lapose.cli.run",
     "lapose.cli.metrics",

@@ -1,0 +1,160 @@
+"""``lapose data generate|sequence|prepare``: synthetic NOCS data with Blender, and label preparation.
+
+Heavy imports (bpy, trimesh, the generator) happen inside the command functions.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def parse_intrinsics(text: str):
+    """``real275`` | ``camera25`` | ``fx,fy,cx,cy,width,height`` | path to a camera.json → Intrinsics."""
+    from lapose.geometry.camera import CAMERA25, REAL275, Intrinsics
+
+    key = text.strip().lower()
+    if key == "real275":
+        return REAL275
+    if key == "camera25":
+        return CAMERA25
+    if os.path.isfile(text):
+        from lapose.formats.nocs_dataset import read_camera
+
+        return read_camera(text)
+    parts = text.split(",")
+    if len(parts) == 6:
+        try:
+            fx, fy, cx, cy = (float(p) for p in parts[:4])
+            width, height = int(parts[4]), int(parts[5])
+        except ValueError:
+            pass
+        else:
+            return Intrinsics(fx, fy, cx, cy, width, height)
+    raise ValueError(f"--intrinsics {text!r}: expected real275, camera25, 'fx,fy,cx,cy,width,height' "
+                     f"or a camera.json file")
+
+
+def _add_render_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--intrinsics", default="real275",
+                        help="real275 (default), camera25, 'fx,fy,cx,cy,width,height' or a camera.json")
+    parser.add_argument("--samples", type=int, default=None,
+                        help="Cycles samples per pixel of the colour image (default 2; denoised)")
+    parser.add_argument("--no-denoise", action="store_true", help="turn OpenImageDenoise off")
+    parser.add_argument("--denoiser-quality", choices=("HIGH", "BALANCED", "FAST"), default="BALANCED")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes, each with its own Blender")
+    parser.add_argument("--threads", type=int, default=0, help="Cycles threads per worker (0: cores / workers)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    data = subparsers.add_parser("data", help="generate synthetic NOCS data with Blender; prepare labels")
+    sub = data.add_subparsers(dest="data_command", metavar="ACTION")
+
+    gen = sub.add_parser("generate", help="render a NOCS-layout dataset (CAMERA25/REAL275 layout)")
+    gen.add_argument("--out", required=True, help="dataset root (created; resumes when it holds this split)")
+    gen.add_argument("--images", type=int, required=True, help="number of images of this split")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--split", choices=("train", "test"), default="train",
+                     help="train and test draw from disjoint shape sets")
+    gen.add_argument("--objects", default="1-5", help="objects per image, 'N' or 'MIN-MAX' (default 1-5)")
+    gen.add_argument("--distractors", type=int, default=2, help="at most this many distractor objects")
+    gen.add_argument("--categories", default=None, help="comma-separated subset of the six categories")
+    gen.add_argument("--meshes", default=None, help="folder of user meshes: <folder>/<category>/*.obj|glb|ply")
+    gen.add_argument("--backgrounds", default=None, help="folder of images used as table textures")
+    gen.add_argument("--limit", type=int, default=None, help="render at most this many new images, then stop")
+    _add_render_options(gen)
+    gen.set_defaults(func=run_generate)
+
+    seq = sub.add_parser("sequence", help="render a static scene along a smooth camera path")
+    seq.add_argument("--out", required=True, help="sequence folder (frames/, camera.json, poses, NOCS layout)")
+    seq.add_argument("--frames", type=int, required=True)
+    seq.add_argument("--seed", type=int, default=0)
+    seq.add_argument("--path", choices=("orbit", "handheld"), default="handheld", help="camera path style")
+    seq.add_argument("--objects", type=int, default=4, help="category objects in the scene")
+    seq.add_argument("--sweep", type=float, default=70.0, help="azimuth swept by the camera, degrees")
+    seq.add_argument("--split", choices=("train", "test"), default="test", help="shape pool to draw from")
+    _add_render_options(seq)
+    seq.set_defaults(func=run_sequence)
+
+    prep = sub.add_parser("prepare", help="build _label.pkl files from color/coord/depth/mask/meta (Umeyama)")
+    prep.add_argument("--data", required=True, help="dataset root with <split>_list.txt files, or an image folder")
+    prep.add_argument("--split", default=None, help="only this split's list file (default: every *_list.txt)")
+    prep.add_argument("--overwrite", action="store_true", help="replace existing _label.pkl files")
+    prep.add_argument("--no-progress", action="store_true")
+    prep.set_defaults(func=run_prepare)
+
+    data.set_defaults(func=lambda args: data.print_help() or 2)
+
+
+def _object_range(text: str) -> tuple[int, int]:
+    try:
+        if "-" in text:
+            lo, hi = (int(v) for v in text.split("-", 1))
+        else:
+            lo = hi = int(text)
+    except ValueError:
+        raise ValueError(f"--objects {text!r}: expected N or MIN-MAX") from None
+    return lo, hi
+
+
+def _render_config(args):
+    from pipeline.synth.render import RenderConfig
+
+    return RenderConfig(samples=2 if args.samples is None else args.samples, denoise=not args.no_denoise,
+                        denoiser_quality=args.denoiser_quality)
+
+
+def _list_images(folder: str | None) -> tuple[str, ...]:
+    if not folder:
+        return ()
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"--backgrounds folder {folder!r} does not exist")
+    images = tuple(sorted(os.path.join(folder, f) for f in os.listdir(folder)
+                          if f.lower().endswith((".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff"))))
+    if not images:
+        raise ValueError(f"--backgrounds folder {folder!r} holds no images")
+    return images
+
+
+def run_generate(args) -> int:
+    from lapose.categories import CATEGORIES, category
+    from pipeline.synth.generate import GenerateConfig, generate
+    from pipeline.synth.scene import SceneConfig
+
+    lo, hi = _object_range(args.objects)
+    cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
+    scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=lo,
+                        max_objects=hi, max_distractors=args.distractors, backgrounds=_list_images(args.backgrounds))
+    config = GenerateConfig(out=args.out, images=args.images, seed=args.seed, split=args.split, workers=args.workers,
+                            threads_per_worker=args.threads, render=_render_config(args), scene=scene,
+                            meshes=args.meshes, limit=args.limit, progress=not args.no_progress)
+    manifest = generate(config)
+    split = manifest["splits"][args.split]
+    print(json.dumps({"out": args.out, "split": args.split, "images_completed": split["images_completed"],
+                      "images_requested": split["images_requested"], "rendered_now": split["last_run"]["rendered"],
+                      "seconds": split["last_run"]["seconds"]}))
+    return 0
+
+
+def run_sequence(args) -> int:
+    from pipeline.synth.scene import SceneConfig
+    from pipeline.synth.sequence import SequenceConfig, render_sequence
+
+    scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), min_objects=args.objects,
+                        max_objects=args.objects, max_distractors=0)
+    config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,
+                            objects=args.objects, split=args.split, workers=args.workers,
+                            threads_per_worker=args.threads, render=_render_config(args), scene=scene,
+                            progress=not args.no_progress)
+    summary = render_sequence(config)
+    print(json.dumps(summary))
+    return 0
+
+
+def run_prepare(args) -> int:
+    from pipeline.synth.prepare import prepare_dataset
+
+    summary = prepare_dataset(args.data, split=args.split, overwrite=args.overwrite, progress=not args.no_progress)
+    print(json.dumps(summary))
+    return 0

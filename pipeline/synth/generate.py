@@ -1,0 +1,361 @@
+"""Generate a NOCS-layout dataset: worker processes, completion record, resume, manifest.
+
+Layout (docs/data_generator.md): image ``i`` of split ``s`` has the prefix
+``<out>/<s>/<i // 10:05d>/<i % 10:04d>`` (CAMERA25 style: ten images per folder), plus
+``camera.json``, ``<s>_list.txt``, ``manifest.json`` and ``obj_models/`` at the root.
+
+Determinism: image ``i`` is drawn from ``SeedSequence([seed, split code, i])`` and rendered with
+a fixed Cycles seed, so its labels do not depend on the worker count, the order of work or
+on resuming.  Resume: each worker appends one JSON line per finished image to its own file
+under ``<out>/.progress/`` *after* all six files are in place (each written atomically); a
+restarted run skips exactly the images found there.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import glob
+import importlib.util
+import json
+import logging
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from lapose import __version__
+from lapose.categories import CATEGORIES, category
+from lapose.formats import nocs_dataset as nd
+from lapose.geometry.camera import REAL275, Intrinsics
+
+from .render import RenderConfig
+from .scene import SceneConfig, sample_scene
+from .shapes import (DEFAULT_POOL_SIZE, SPLIT_CODES, Shape, find_user_meshes, load_user_mesh, make_shape,
+                     parse_shape_id)
+
+GENERATOR_VERSION = "1.0.0"
+PROGRESS_DIR = ".progress"
+STAGING_DIR = ".staging"
+log = logging.getLogger("lapose.synth")
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """A dataset generation run.  ``out`` is the dataset root; ``images`` the split's total."""
+
+    out: str
+    images: int
+    seed: int = 0
+    split: str = "train"
+    workers: int = 2
+    #: Cycles threads per worker; 0 = cores // workers.
+    threads_per_worker: int = 0
+    render: RenderConfig = field(default_factory=RenderConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    #: Shapes per category in the split's pool, and the seed of the shape library.
+    pool_size: int = 0
+    library_seed: int = 0
+    #: Optional folder of user meshes ``<folder>/<category>/*.obj|glb|ply``.
+    meshes: str | None = None
+    #: Stop after rendering this many new images (None = all); the run can be resumed.
+    limit: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLIT_CODES:
+            raise ValueError(f"--split must be one of {', '.join(SPLIT_CODES)}, got {self.split!r}")
+        if self.images < 1:
+            raise ValueError(f"--images must be >= 1, got {self.images}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if self.pool_size < 0:
+            raise ValueError(f"pool size must be >= 0, got {self.pool_size}")
+        if self.limit is not None and self.limit < 0:
+            raise ValueError(f"--limit must be >= 0, got {self.limit}")
+
+    @property
+    def effective_pool_size(self) -> int:
+        return self.pool_size or DEFAULT_POOL_SIZE[self.split]
+
+    def fingerprint(self) -> dict:
+        """Everything that changes the images (not the count, workers, threads or limit)."""
+        scene = dataclasses.asdict(self.scene)
+        scene["intrinsics"] = self.scene.intrinsics.to_dict()
+        render = dataclasses.asdict(self.render)
+        render.pop("threads")
+        return {"generator_version": GENERATOR_VERSION, "seed": self.seed, "split": self.split,
+                "pool_size": self.effective_pool_size, "library_seed": self.library_seed,
+                "meshes": os.path.abspath(self.meshes) if self.meshes else None,
+                "scene": json.loads(json.dumps(scene)), "render": render}
+
+
+def image_prefix(split: str, index: int) -> str:
+    """Root-relative prefix of image ``index`` (``train/00012/0003``)."""
+    return f"{split}/{index // 10:05d}/{index % 10:04d}"
+
+
+def image_rng(seed: int, split: str, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_CODES[split], int(index)]))
+
+
+class ShapeLibrary:
+    """Picks shapes for a split: procedural pool members, or user meshes where given."""
+
+    def __init__(self, split: str, pool_size: int, library_seed: int = 0, meshes: str | None = None):
+        self.split, self.pool_size, self.library_seed = split, pool_size, library_seed
+        self.user = find_user_meshes(meshes) if meshes else {}
+
+    def __call__(self, category_name: str, rng: np.random.Generator) -> Shape:
+        paths = self.user.get(category_name)
+        if paths:
+            return load_user_mesh(paths[int(rng.integers(len(paths)))], category_name)
+        return make_shape(category_name, self.split, int(rng.integers(self.pool_size)), self.library_seed)
+
+
+# --------------------------------------------------------------------------------------
+# Completion record
+# --------------------------------------------------------------------------------------
+def read_records(out: str, split: str) -> dict[int, dict]:
+    """Finished images of ``split`` by index, from every worker's record file.
+
+    A line cut short by a kill is ignored (that image is rendered again).
+    """
+    done: dict[int, dict] = {}
+    for path in sorted(glob.glob(os.path.join(out, PROGRESS_DIR, f"{split}.*.jsonl"))):
+        with open(path, encoding="utf-8") as handle:
+            for line in handle:
+                try:
+                    record = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(record, dict) and "index" in record:
+                    done[int(record["index"])] = record
+    return done
+
+
+def _append_record(out: str, split: str, record: dict) -> None:
+    path = os.path.join(out, PROGRESS_DIR, f"{split}.{os.getpid()}.jsonl")
+    with open(path, "a", encoding="utf-8") as handle:
+        handle.write(json.dumps(record, sort_keys=True) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+# --------------------------------------------------------------------------------------
+# Worker side (runs in a spawned process that imports bpy itself)
+# --------------------------------------------------------------------------------------
+def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
+    """Render ``indices`` in this process; returns their records (also appended to the record file)."""
+    from .render import Renderer  # noqa: PLC0415 - imports bpy
+
+    library = ShapeLibrary(config.split, config.effective_pool_size, config.library_seed, config.meshes)
+    renderer = Renderer(config.render, os.path.join(config.out, STAGING_DIR))
+    records = []
+    for index in indices:
+        start = time.perf_counter()
+        spec = sample_scene(image_rng(config.seed, config.split, index), config.scene, library)
+        renderer.build(spec)
+        record = renderer.render_to_prefix(os.path.join(config.out, image_prefix(config.split, index)))
+        record["prefix"] = image_prefix(config.split, index)
+        record["index"] = index
+        record["seconds"]["total"] = round(time.perf_counter() - start, 4)
+        _append_record(config.out, config.split, record)
+        records.append(record)
+    return records
+
+
+def _quiet_worker_init() -> None:
+    """Keep Blender's per-render chatter off the terminal of the parent (it writes to fd 1)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+
+
+# --------------------------------------------------------------------------------------
+# Driver
+# --------------------------------------------------------------------------------------
+def check_output_folder(out: str) -> None:
+    """Create ``out`` if needed and prove it is writable; raise ``PermissionError``/``ValueError`` otherwise."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"output {out!r} exists and is not a folder")
+    try:
+        os.makedirs(out, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        raise PermissionError(f"output folder {out!r} is not writable: {exc.strerror or exc}") from exc
+
+
+def check_blender() -> None:
+    if importlib.util.find_spec("bpy") is None:
+        raise RuntimeError("the data generator needs the 'bpy' module (pip install bpy==5.0.1, "
+                           "or `make venv`)")
+
+
+def _check_fingerprint(config: GenerateConfig) -> None:
+    path = os.path.join(config.out, PROGRESS_DIR, f"{config.split}.config.json")
+    fingerprint = config.fingerprint()
+    if os.path.exists(path):
+        with open(path, encoding="utf-8") as handle:
+            previous = json.load(handle)
+        if previous != fingerprint:
+            changed = sorted(k for k in set(previous) | set(fingerprint) if previous.get(k) != fingerprint.get(k))
+            raise ValueError(f"{config.out} already holds a {config.split} split made with other settings "
+                             f"({', '.join(changed)} differ); resume with the same arguments or use a new folder")
+    else:
+        nd.atomic_write_text(path, json.dumps(fingerprint, indent=2, sort_keys=True) + "\n")
+    camera_path = os.path.join(config.out, nd.CAMERA_FILE)
+    if os.path.exists(camera_path):
+        if nd.read_camera(camera_path) != config.scene.intrinsics:
+            raise ValueError(f"{camera_path} has other intrinsics than this run; use a new folder")
+    else:
+        nd.write_camera(camera_path, config.scene.intrinsics)
+
+
+def _chunks(items: list[int], size: int) -> Iterable[list[int]]:
+    for start in range(0, len(items), size):
+        yield items[start:start + size]
+
+
+def generate(config: GenerateConfig, on_progress: Callable[[dict], None] | None = None) -> dict:
+    """Render the missing images of ``config`` and write list files + manifest; returns the manifest.
+
+    Bad settings and an unwritable output raise before anything is rendered.
+    """
+    check_blender()
+    check_output_folder(config.out)
+    if config.meshes:
+        find_user_meshes(config.meshes)  # fail early on a bad mesh folder
+    os.makedirs(os.path.join(config.out, PROGRESS_DIR), exist_ok=True)
+    _check_fingerprint(config)
+
+    done = read_records(config.out, config.split)
+    todo = [i for i in range(config.images) if i not in done]
+    if config.limit is not None:
+        todo = todo[:config.limit]
+    threads = config.threads_per_worker or max(1, (os.cpu_count() or 1) // config.workers)
+    worker_config = dataclasses.replace(config, render=dataclasses.replace(config.render, threads=threads))
+    workers = min(config.workers, max(1, len(todo)))
+    # Small batches: a worker keeps its Blender process, the parent sees steady progress.
+    batch = max(1, min(4, len(todo) // (4 * workers) or 1))
+    start = time.perf_counter()
+    rendered = 0
+    bar = _progress(len(todo), config.progress, f"{config.split} images")
+    try:
+        if todo:
+            context = mp.get_context("spawn")
+            with cf.ProcessPoolExecutor(workers, mp_context=context, initializer=_quiet_worker_init) as pool:
+                futures = [pool.submit(_worker_render, worker_config, chunk) for chunk in _chunks(todo, batch)]
+                try:
+                    for future in cf.as_completed(futures):
+                        for record in future.result():
+                            rendered += 1
+                            bar(record)
+                            if on_progress:
+                                on_progress(record)
+                except BaseException:
+                    for future in futures:
+                        future.cancel()
+                    raise
+    finally:
+        bar(None)
+        manifest = finalise(config, seconds=time.perf_counter() - start, rendered=rendered)
+    return manifest
+
+
+def _progress(total: int, enabled: bool, label: str) -> Callable[[dict | None], None]:
+    """tqdm on a terminal, plain log lines otherwise; call with a record per image, None to close."""
+    if not enabled or total == 0:
+        return lambda record: None
+    if sys.stderr.isatty():
+        from tqdm import tqdm  # noqa: PLC0415
+
+        bar = tqdm(total=total, desc=label, unit="img")
+
+        def update(record):
+            if record is None:
+                bar.close()
+            else:
+                bar.update(1)
+        return update
+    state = {"n": 0, "t0": time.perf_counter(), "last": 0.0}
+
+    def log_line(record):
+        if record is None:
+            return
+        state["n"] += 1
+        now = time.perf_counter()
+        if now - state["last"] >= 5.0 or state["n"] == total:
+            state["last"] = now
+            rate = state["n"] / max(now - state["t0"], 1e-9)
+            print(f"{label}: {state['n']}/{total} ({rate:.2f} img/s)", file=sys.stderr, flush=True)
+    return log_line
+
+
+def finalise(config: GenerateConfig, seconds: float = 0.0, rendered: int = 0) -> dict:
+    """Write the split's list file, ``obj_models/`` and ``manifest.json`` from the completion record."""
+    done = read_records(config.out, config.split)
+    indices = sorted(i for i in done if i < config.images)
+    nd.write_list(nd.list_file(config.out, config.split), [image_prefix(config.split, i) for i in indices])
+    counts = {name: 0 for name in CATEGORIES}
+    shape_ids: set[str] = set()
+    for i in indices:
+        for cls_id, _inst, model in done[i]["instances"]:
+            counts[category(cls_id).name] += 1
+            shape_ids.add(model)
+    write_object_models(config.out, config.split, sorted(shape_ids), config)
+    manifest_path = os.path.join(config.out, "manifest.json")
+    manifest = {}
+    if os.path.exists(manifest_path):
+        with open(manifest_path, encoding="utf-8") as handle:
+            manifest = json.load(handle)
+    manifest.update({"generator": "lapose data generate", "generator_version": GENERATOR_VERSION,
+                     "lapose_version": __version__, "camera": config.scene.intrinsics.to_dict()})
+    manifest.setdefault("splits", {})[config.split] = {
+        "seed": config.seed,
+        "images_requested": config.images,
+        "images_completed": len(indices),
+        "list_file": os.path.basename(nd.list_file(config.out, config.split)),
+        "instances_per_category": counts,
+        "shape_ids": sorted(shape_ids),
+        "settings": config.fingerprint(),
+        "last_run": {"rendered": rendered, "seconds": round(seconds, 2),
+                     "workers": config.workers},
+    }
+    nd.atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return manifest
+
+
+def write_object_models(out: str, split: str, shape_ids: list[str], config: GenerateConfig,
+                        points: int = 1024) -> None:
+    """``obj_models/synth_<split>.pkl`` (model → (1024, 3) NOCS surface points) and ``mug_meta.pkl``.
+
+    Our mugs are modelled in the body-centred frame already, so their ``mug_meta`` entries are
+    the identity ``[0, 0, 0], 1``: a loader applying the SPD re-centring changes nothing.
+    """
+    import pickle  # noqa: PLC0415
+
+    import trimesh  # noqa: PLC0415
+
+    models = {}
+    for shape_id in shape_ids:
+        try:
+            name, shape_split, number = parse_shape_id(shape_id)
+        except ValueError:  # user meshes are the user's own files
+            continue
+        shape = make_shape(name, shape_split, number, config.library_seed)
+        samples, _ = trimesh.sample.sample_surface(shape.mesh(), points, seed=number)
+        models[shape_id] = samples.astype(np.float32)
+    folder = os.path.join(out, "obj_models")
+    os.makedirs(folder, exist_ok=True)
+    nd.atomic_write_bytes(os.path.join(folder, f"synth_{split}.pkl"),
+                          pickle.dumps(dict(sorted(models.items())), protocol=nd.PICKLE_PROTOCOL))
+    meta = nd.read_mug_meta(nd.mug_meta_path(out))
+    meta.update({k: (np.zeros(3), 1.0) for k in shape_ids if k.startswith("mug_")})
+    nd.write_mug_meta(nd.mug_meta_path(out), meta)
