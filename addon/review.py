@@ -48,7 +48,9 @@ def rebuild_items(scene: bpy.types.Scene) -> None:
         item.uncertainty = uncertainty_of(orig)
         item.verified = bool(orig.get("verified", False))
         item.corrected = bool(orig.get("corrected", False))
+    follow, settings.follow_selection = settings.follow_selection, False   # no jump while rebuilding
     settings.active_index = 0 if len(settings.items) else -1
+    settings.follow_selection = follow
 
 
 def find_item(scene, track_id: int, frame: int):
@@ -86,7 +88,8 @@ def focus_item(context, index: int) -> None:
     """Jump the timeline to the item's frame and make its proxy the only selected, active object."""
     scene = context.scene
     item = scene.lapose.items[index]
-    scene.lapose.active_index = index
+    if scene.lapose.active_index != index:   # the index's update callback calls back here
+        scene.lapose.active_index = index
     scene.lapose.review_started = True
     scene.frame_set(item.frame)
     obj = bio.proxies(scene).get(item.track_id)

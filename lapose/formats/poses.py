@@ -213,7 +213,7 @@ class FramePoses:
     def image_path(self, poses_file: str | os.PathLike) -> Path:
         """Absolute path of the frame image, resolving a relative ``image`` against ``poses_file``'s folder."""
         path = Path(self.image)
-        return path if path.is_absolute() else Path(poses_file).resolve().parent / path
+        return path if path.is_absolute() else Path(os.path.normpath(Path(poses_file).resolve().parent / path))
 
     def instance(self, track_id: int) -> PoseInstance | None:
         """The instance of ``track_id`` in this frame, or None."""
