@@ -71,9 +71,8 @@ def plot_ap_curves(curves: Mapping, out_dir: str | os.PathLike, *, label: str = 
     ``baselines`` maps a label to another such dict, drawn dotted in the same colours for a
     side-by-side comparison.  Uses matplotlib's Agg backend; returns the written paths.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+    # The Agg canvas is attached explicitly: no pyplot, no global backend switch.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     out_dir = Path(out_dir)
@@ -86,6 +85,7 @@ def plot_ap_curves(curves: Mapping, out_dir: str | os.PathLike, *, label: str = 
             continue
         block = curves[pass_name]
         fig = Figure(figsize=(13.5, 4.2))
+        FigureCanvasAgg(fig)
         axes = fig.subplots(1, 3)
         panels = (("iou", "NIoU" if pass_name == "norm" else "3D IoU"), ("rotation", "rotation error (°)"),
                   ("translation", f"translation error ({block['translation']['unit']})"))

@@ -48,7 +48,8 @@ class MetricsConfig:
     shift_sentinel: the translation threshold of the metrics without a translation limit
         (``10deg``): LaPose 100000 (unlimited), NOCS 100 (cm, or 1.0 d in the normalised pass).
     clip_arccos: clip the arccos argument of the rotation error to [−1, 1].  NOCS and LaPose do
-        not; a rounding-induced NaN then passes every threshold (only matters near 180°).
+        not: a rounding-induced NaN then passes every threshold but is visited last in the
+        θ + Δ ordering (docs/metrics.md, "Deviations").
     symmetry_steps: prediction rotations about y tried for symmetric objects (18° steps).
     """
 
@@ -70,9 +71,11 @@ class MetricsConfig:
 
 #: LaPose's corrected metrics (the paper's tables), with the arccos argument clipped.
 LAPOSE = MetricsConfig()
-#: The original NOCS protocol: axis-0 IoU, GT-filtered pose APs, sentinel 100, unclipped arccos.
-LEGACY_NOCS = MetricsConfig(iou_method="legacy_axis0", filter_gt_for_pose=True, shift_sentinel=100.0,
-                            clip_arccos=False)
+#: The original NOCS protocol: axis-0 IoU, GT-filtered pose APs, sentinel 100.  The arccos is
+#: clipped (as in the SPD family most older papers used): unclipped, a perfect prediction whose
+#: argument rounds just above 1 gets θ = NaN, its own GT sorts *last* (NaN θ + Δ) and it can take
+#: another nearby GT of its class, so perfect float32 results would not score 100.
+LEGACY_NOCS = MetricsConfig(iou_method="legacy_axis0", filter_gt_for_pose=True, shift_sentinel=100.0)
 
 #: Named IoU metrics: key → IoU threshold.
 IOU_METRICS: dict[PassName, dict[str, float]] = {
