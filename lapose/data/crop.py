@@ -5,7 +5,7 @@ with the *same* square (centre c, side S) by one affine warp with nearest-neighb
 
 * :func:`square_window` — the test-time window: the tight box's longer side rounded up to the
   next multiple of 40 px, centred on the box, shifted to lie inside the frame.
-* :func:`test_crop` — window centre and S = 1.5 × window side (capped at the frame's longer side).
+* :func:`inference_crop` — window centre and S = 1.5 × window side (capped at the frame's longer side).
 * :func:`dzi_crop` — training "dynamic zoom-in": random scale ×U[0.75, 1.25] and shift U[±0.25] of
   the window, then ×1.5.
 * :func:`crop_and_resize` — the warp; :func:`coord_2d_map` — full-frame-normalised pixel coordinates.
@@ -88,7 +88,7 @@ def box_wh(bbox, width: int, height: int) -> tuple[float, float]:
     return float(x2 - x1), float(y2 - y1)
 
 
-def test_crop(bbox, width: int, height: int, pad_scale: float = PAD_SCALE) -> CropBox:
+def inference_crop(bbox, width: int, height: int, pad_scale: float = PAD_SCALE) -> CropBox:
     """Deterministic test crop: window centre, S = min(pad_scale·side, max(width, height))."""
     cx, cy, side = square_window(bbox, width, height)
     return CropBox((cx, cy), float(min(pad_scale * side, max(width, height))), box_wh(bbox, width, height))

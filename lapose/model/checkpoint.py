@@ -191,11 +191,25 @@ def load_into(model: LaPoseNet, path: str | os.PathLike) -> None:
         raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
     mine = architecture_id(model)
     if obj.get("architecture") != mine:
-        detail = _state_mismatch(model.state_dict(), obj["state_dict"]) or "same tensors, different config"
+        theirs = _flatten(json.loads(obj["config_json"]))
+        own = _flatten(model.config.to_dict())
+        fields = [f"{k}: {theirs.get(k)!r} vs {own.get(k)!r}" for k in sorted(set(theirs) | set(own))
+                  if theirs.get(k) != own.get(k) and k != "preset" and not k.startswith("scale_net.")]
+        detail = _state_mismatch(model.state_dict(), obj["state_dict"]) or "same tensors"
         raise ValueError(f"checkpoint {path} was saved for another architecture (preset {obj.get('preset')!r}, "
-                         f"id {obj.get('architecture')}) than this model (preset {model.config.preset!r}, id {mine}):"
-                         f" {detail}")
+                         f"id {obj.get('architecture')}) than this model (preset {model.config.preset!r}, id {mine}); "
+                         f"config differs in {'; '.join(fields[:8]) or 'nothing'}; {detail}")
     model.load_state_dict(obj["state_dict"])
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+    return out
 
 
 def load_scale_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> ScaleNet:

@@ -21,7 +21,7 @@ import torch
 
 from lapose import __version__
 from lapose.categories import category, mean_diagonal
-from lapose.data.crop import crop_and_resize, crop_coord_2d, test_crop
+from lapose.data.crop import crop_and_resize, crop_coord_2d, inference_crop
 from lapose.geometry import Intrinsics
 
 from .checkpoint import load_checkpoint, load_scale_checkpoint, save_checkpoint, write_random_checkpoint
@@ -148,7 +148,7 @@ class PoseEstimator:
         if mask.shape != (h, w):
             raise ValueError(f"{where}: mask must have the frame's shape ({h}, {w}), got {mask.shape}")
         try:
-            crop = test_crop(det.bbox, w, h)
+            crop = inference_crop(det.bbox, w, h)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
         item = {
