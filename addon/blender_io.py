@@ -198,7 +198,7 @@ def category_material(category: str) -> bpy.types.Material:
         colour = (*CATEGORY_COLOURS[category], 1.0)
         mat.diffuse_color = colour
         bsdf = mat.node_tree.nodes.get("Principled BSDF") if mat.node_tree else None
-        if bsdf is None:
+        if bsdf is None:   # Blender < 5: node trees are opt-in
             mat.use_nodes = True
             bsdf = mat.node_tree.nodes.get("Principled BSDF")
         bsdf.inputs["Base Color"].default_value = colour

@@ -102,7 +102,8 @@ def _nocs_material() -> bpy.types.Material:
         return mat
     mat = bpy.data.materials.new("LaPose NOCS")
     mat[bio.TAG] = "nocs_material"
-    mat.use_nodes = True
+    if mat.node_tree is None:   # Blender < 5: node trees are opt-in
+        mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     nodes.clear()
     coords = nodes.new("ShaderNodeTexCoord")
@@ -124,7 +125,8 @@ def _id_depth_material() -> bpy.types.Material:
         return mat
     mat = bpy.data.materials.new("LaPose ID Depth")
     mat[bio.TAG] = "id_material"
-    mat.use_nodes = True
+    if mat.node_tree is None:   # Blender < 5: node trees are opt-in
+        mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     nodes.clear()
     attr = nodes.new("ShaderNodeAttribute")

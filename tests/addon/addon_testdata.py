@@ -57,13 +57,13 @@ def make_instances(frame: int) -> list[P.PoseInstance]:
 
 def write_sequence(folder, n_frames: int = 5, K: Intrinsics = SMALL_K, footage: bool = True) -> str:
     """Write ``frames/000000.png ...`` (distinct flat colours) and ``poses.jsonl``; returns its path."""
-    import cv2
-
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "frames").mkdir(exist_ok=True)
     frames = []
     for f in range(n_frames):
         if footage:
+            import cv2
+
             img = np.zeros((K.height, K.width, 3), np.uint8)
             img[:] = (40 + 30 * f, 90, 160 - 20 * f)
             img[:, : K.width // 3] = (200, 200 - 30 * f, 50)

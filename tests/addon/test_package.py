@@ -1,0 +1,117 @@
+"""Packaging: manifest, Blender's build + validate, zip install/enable/uninstall, no torch, no writes."""
+import os
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import lapose  # noqa: E402
+from lapose.cli.addon import VENDOR_DIR, check_imports, repo_root  # noqa: E402
+from lapose.cli.main import main as lapose_main  # noqa: E402
+
+pytestmark = pytest.mark.blender
+
+OPERATORS = ["import_scene.lapose_poses", "lapose.export_poses", "lapose.export_training", "lapose.render_preview",
+             "lapose.next_uncertain", "lapose.set_flag", "lapose.nudge", "lapose.key_pose", "lapose.set_track_size",
+             "lapose.copy_pose"]
+
+
+def _registered(idname: str) -> bool:
+    group, name = idname.split(".")
+    try:
+        getattr(getattr(bpy.ops, group), name).get_rna_type()
+        return True
+    except (KeyError, AttributeError):
+        return False
+
+
+def test_manifest_fields():
+    manifest = tomllib.loads((repo_root() / "blender_manifest.toml").read_text())
+    assert manifest["id"] == "lapose_studio" and manifest["version"] == lapose.__version__
+    assert manifest["blender_version_min"] == "4.2.0" and manifest["license"] == ["SPDX:GPL-3.0-or-later"]
+    assert manifest["type"] == "add-on" and "files" in manifest["permissions"]
+    assert "network" not in manifest["permissions"]
+    assert len(manifest["tagline"]) <= 64 and manifest["tagline"][-1].isalnum()
+
+
+def test_build_contents(built):
+    names = zipfile.ZipFile(built.zip_path).namelist()
+    for required in ("blender_manifest.toml", "__init__.py", f"{VENDOR_DIR}/formats/poses_schema.json",
+                     f"{VENDOR_DIR}/formats/poses.py", f"{VENDOR_DIR}/geometry/camera.py", f"{VENDOR_DIR}/categories.py"):
+        assert required in names, required
+    assert not any("__pycache__" in n or n.startswith(".") for n in names)
+    # The vendored modules are byte copies of the repository's (one source of truth).
+    root = repo_root()
+    for rel in ("formats/poses.py", "geometry/camera.py", "categories.py"):
+        assert (built.staging / VENDOR_DIR / rel).read_bytes() == (root / "lapose" / rel).read_bytes()
+    assert check_imports(built.staging) == []
+
+
+def test_check_imports_flags_torch(tmp_path):
+    (tmp_path / "bad.py").write_text("import torch\nimport numpy\n\ndef f():\n    import cv2\n")
+    assert check_imports(tmp_path) == ["bad.py: imports torch"]
+
+
+def test_cli_build_refuses_foreign_folder(tmp_path, capsys):
+    (tmp_path / "lapose_studio").mkdir()
+    assert lapose_main(["addon", "build", "--out", str(tmp_path)]) == 2
+    assert "was not made by" in capsys.readouterr().err
+
+
+def test_zip_installs_registers_and_uninstalls(built, tmp_path):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    user_ext = Path(bpy.utils.user_resource("EXTENSIONS"))
+    assert str(user_ext).startswith(os.environ["BLENDER_USER_RESOURCES"])   # never the real home
+    assert bpy.ops.extensions.package_install_files(filepath=str(built.zip_path), repo="user_default",
+                                                    enable_on_install=True) == {"FINISHED"}
+    installed = user_ext / "user_default" / "lapose_studio"
+    assert (installed / "blender_manifest.toml").is_file()
+    import addon_utils
+    assert "bl_ext.user_default.lapose_studio" in {m.__name__ for m in addon_utils.modules() if
+                                                   addon_utils.check(m.__name__)[1]}
+    for idname in OPERATORS:
+        assert _registered(idname), idname
+    assert hasattr(bpy.types.Scene, "lapose")
+    before = sorted(p.relative_to(installed) for p in installed.rglob("*") if "__pycache__" not in p.parts)
+    # Use it once: nothing may be written into the add-on folder.
+    from addon_testdata import write_sequence
+    path = write_sequence(tmp_path / "seq", n_frames=2, footage=False)
+    assert bpy.ops.import_scene.lapose_poses(filepath=path) == {"FINISHED"}
+    bpy.ops.lapose.export_poses(filepath=str(tmp_path / "out.jsonl"))
+    after = sorted(p.relative_to(installed) for p in installed.rglob("*") if "__pycache__" not in p.parts)
+    assert after == before
+    idx = [r.module for r in bpy.context.preferences.extensions.repos].index("user_default")
+    assert bpy.ops.extensions.package_uninstall(repo_index=idx, pkg_id="lapose_studio") == {"FINISHED"}
+    assert not installed.exists()
+    for idname in OPERATORS:
+        assert not _registered(idname), idname
+    assert not hasattr(bpy.types.Scene, "lapose")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def test_addon_never_imports_torch(built, tmp_path):
+    """Enable, import, export and render in a fresh process: torch (and cv2) must never load."""
+    script = f"""
+import sys, bpy, addon_utils
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from addon_testdata import write_sequence, enable_from
+from pathlib import Path
+enable_from({str(built.staging.parent)!r})
+path = write_sequence(Path({str(tmp_path)!r}) / "seq", n_frames=2, footage=False)
+assert bpy.ops.import_scene.lapose_poses(filepath=path) == {{'FINISHED'}}
+for item in bpy.context.scene.lapose.items: item.verified = True
+assert bpy.ops.lapose.export_poses(filepath={str(tmp_path / 'o.jsonl')!r}) == {{'FINISHED'}}
+bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'torchvision', 'timm', 'scipy', 'cv2', 'trimesh'))
+print('HEAVY', bad)
+sys.exit(1 if bad else 0)
+"""
+    # The helper module writes footage with cv2; disable footage so cv2 is not needed.
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(repo_root())})
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "HEAVY []" in proc.stdout

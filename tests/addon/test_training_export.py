@@ -1,0 +1,69 @@
+"""Training-sample export: NOCS layout written from Blender, consistent NOCS / depth / pose / mask."""
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from addon_testdata import submodule, write_sequence  # noqa: E402
+from lapose.categories import category  # noqa: E402
+from lapose.formats import nocs_dataset as layout  # noqa: E402
+from lapose.formats import poses as P  # noqa: E402
+from lapose.geometry import depth_to_points, mask_to_bbox, nocs_to_camera  # noqa: E402
+
+pytestmark = [pytest.mark.blender]
+
+
+def consistency(sample: layout.NocsImage, K: np.ndarray) -> dict:
+    """Per-instance NOCS↔depth↔pose residuals (metres) of a NOCS-layout sample."""
+    label = sample.label
+    points = depth_to_points(sample.depth, K)
+    out = {}
+    for k, inst_id in enumerate(label["instance_ids"]):
+        m = sample.instance_mask(inst_id) & (sample.depth > 0)
+        X = nocs_to_camera(sample.coord[m], label["rotations"][k], label["translations"][k], label["scales"][k])
+        out[inst_id] = {"pixels": int(m.sum()), "p95": float(np.percentile(np.linalg.norm(X - points[m], axis=1), 95)),
+                        "median": float(np.median(np.linalg.norm(X - points[m], axis=1)))}
+    return out
+
+
+def test_training_export_is_consistent(lp, tmp_path):
+    path = write_sequence(tmp_path / "seq", n_frames=3)
+    bpy.ops.import_scene.lapose_poses(filepath=path)
+    scene = bpy.context.scene
+    review = submodule("review")
+    # Review frames 0 and 2 completely, frame 1 only partly (so it is not exported).
+    for item in scene.lapose.items:
+        if item.frame != 1 or item.track_id == 0:
+            item.verified = True
+    root = tmp_path / "dataset"
+    assert bpy.ops.lapose.export_training(directory=str(root)) == {"FINISHED"}
+    prefixes = layout.read_list(layout.list_file(root, "train"))
+    assert prefixes == ["train/000000", "train/000002"]
+    intr = layout.read_camera(root)
+    poses = {f.frame: f for f in P.read_poses(path)}
+    np.testing.assert_allclose(intr.K, poses[0].K)
+    for prefix, frame in zip(prefixes, (0, 2)):
+        sample = layout.load_image(root / prefix)
+        label = sample.label
+        insts = poses[frame].instances
+        assert sample.color.shape == (intr.height, intr.width, 3)
+        import cv2
+        footage = cv2.imread(str(poses[frame].image_path(path)))[..., ::-1]
+        np.testing.assert_array_equal(sample.color, footage)
+        assert label["class_ids"] == [category(i.category).class_id for i in insts]
+        np.testing.assert_allclose(label["rotations"], [i.R for i in insts], atol=1e-6)
+        np.testing.assert_allclose(label["translations"], [i.t for i in insts], atol=1e-6)
+        np.testing.assert_allclose(label["scales"], [i.d for i in insts], rtol=1e-6)
+        for k, inst_id in enumerate(label["instance_ids"]):
+            np.testing.assert_array_equal(label["bboxes"][k], mask_to_bbox(sample.instance_mask(inst_id)))
+        residuals = consistency(sample, intr.K)
+        print(frame, residuals)
+        for inst_id, r in residuals.items():
+            assert r["pixels"] > 20
+            # 8-bit NOCS quantisation (1/255 of the diagonal d ≈ 1 mm here) + 1 mm depth rounding.
+            assert r["p95"] < 0.004, (frame, inst_id, r)
+    # A second export appends to the list rather than losing it.
+    for item in scene.lapose.items:
+        item.verified = True
+    bpy.ops.lapose.export_training(directory=str(root))
+    assert layout.read_list(layout.list_file(root, "train")) == ["train/000000", "train/000001", "train/000002"]
