@@ -47,6 +47,8 @@ TRAIN_LABEL_FIELDS: tuple[str, ...] = ("class_ids", "bboxes", "scales", "rotatio
                                        "instance_ids", "model_list")
 TEST_LABEL_FIELDS: tuple[str, ...] = ("size", "poses", "handle_visibility")
 CAMERA_FILE = "camera.json"
+#: Permission bits of written files (rw-r--r--, as plain ``open`` would give with the common umask).
+_FILE_MODE = 0o644
 
 
 class NocsFormatError(ValueError):
@@ -74,6 +76,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
+        os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600 files; give them the usual 0644
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -162,7 +162,8 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
         start = time.perf_counter()
         spec = sample_scene(image_rng(config.seed, config.split, index), config.scene, library)
         renderer.build(spec)
-        record = renderer.render_to_prefix(os.path.join(config.out, image_prefix(config.split, index)))
+        record = renderer.render_to_prefix(os.path.join(config.out, image_prefix(config.split, index)),
+                                           cycles_seed=index)
         record["prefix"] = image_prefix(config.split, index)
         record["index"] = index
         record["seconds"]["total"] = round(time.perf_counter() - start, 4)

@@ -52,7 +52,7 @@ class RenderConfig:
     data_png_compression: int = 3
     #: Instances with fewer visible pixels are left out of the label (as the NOCS preparation does).
     min_label_pixels: int = 64
-    #: Render at this resolution percentage (tests only; 100 for data).
+    #: Base Cycles seed (each image adds its index, so noise patterns differ between images).
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -469,7 +469,7 @@ class Renderer:
     # One NOCS-layout image
     # ----------------------------------------------------------------------------------
     def render_to_prefix(self, prefix: str, T_world_cam: np.ndarray | None = None,
-                         extra_files: dict[str, str] | None = None) -> dict:
+                         extra_files: dict[str, str] | None = None, cycles_seed: int = 0) -> dict:
         """Render the current scene (optionally from another camera) and write the six files of ``prefix``.
 
         Every file is written atomically; the returned summary is what the completion record
@@ -482,6 +482,7 @@ class Renderer:
         files = nd.image_files(prefix)
         os.makedirs(os.path.dirname(prefix) or ".", exist_ok=True)
         color_tmp = os.path.join(self.staging_dir, f"color_{os.getpid()}.png")
+        self.scene.cycles.seed = int(self.config.seed) + int(cycles_seed)
         t_rgb = self.render_rgb(color_tmp)
         data = self.render_data()
         start = time.perf_counter()

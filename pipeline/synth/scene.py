@@ -153,7 +153,7 @@ def _table(rng: np.random.Generator, backgrounds: Sequence[str]) -> dict:
     table = {"kind": kind,
              "color_a": _hsv(h, rng.uniform(0.0, 0.6), rng.uniform(0.15, 0.9)),
              "color_b": _hsv(h + rng.normal(0, 0.15), rng.uniform(0.0, 0.7), rng.uniform(0.05, 0.8)),
-             "scale": float(rng.uniform(2.0, 25.0)),
+             "scale": float(rng.uniform(1.5, 12.0)),  # pattern repeats per metre
              "roughness": float(rng.uniform(0.3, 0.95)),
              "rotation_deg": float(rng.uniform(0, 360))}
     if kind == "image":
@@ -198,9 +198,13 @@ def place_objects(rng: np.random.Generator, shapes: Sequence[Shape], scales: Seq
     placed: list[tuple[np.ndarray, float]] = []
     poses = []
     footprints = [_footprint(s, d) for s, d in zip(shapes, scales)]
-    spread = 0.05 + 0.035 * len(shapes)
+    # Half-side of the square the objects are dropped in: about twice their total footprint area,
+    # growing a little after every rejected try so that crowded scenes still fit.
+    area = sum(np.pi * (r + gap) ** 2 for r, _ in footprints)
+    spread = max(0.08, 0.5 * np.sqrt(2.0 * area))
     for (radius, lift) in footprints:
         for _ in range(max_tries):
+            spread *= 1.01
             xy = rng.uniform(-spread, spread, 2)
             if all(np.linalg.norm(xy - q) > radius + r + gap for q, r in placed):
                 placed.append((xy, radius))
