@@ -12,6 +12,7 @@ every pose metric.
 """
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 from typing import Mapping
@@ -19,6 +20,7 @@ from typing import Mapping
 import numpy as np
 
 from lapose.categories import CATEGORIES
+from lapose.formats.nocs_results import atomic_write_bytes
 
 #: Dense thresholds of each pass (LaPose ``eval_precise=1``).  Translation in cm (abs) or d (norm).
 DENSE_IOU = [i / 100 for i in range(101)]
@@ -113,9 +115,7 @@ def plot_ap_curves(curves: Mapping, out_dir: str | os.PathLike, *, label: str = 
             title += ", " + ", ".join(others) + " dotted"
         fig.suptitle(title)
         fig.tight_layout()
-        path = out_dir / f"ap_curves_{pass_name}.png"
-        tmp = out_dir / f".ap_curves_{pass_name}.png.tmp"
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-        written.append(path)
+        buffer = io.BytesIO()
+        fig.savefig(buffer, dpi=dpi, format="png")
+        written.append(atomic_write_bytes(out_dir / f"ap_curves_{pass_name}.png", buffer.getvalue()))
     return written

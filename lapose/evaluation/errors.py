@@ -35,7 +35,7 @@ def rotation_error_deg(RT_pred: np.ndarray, RT_gt: np.ndarray, symmetric: np.nda
     R1 = A1 / np.cbrt(np.linalg.det(A1))[..., None, None]
     R2 = A2 / np.cbrt(np.linalg.det(A2))[..., None, None]
     # trace(R1 R2ᵀ) = Σ_ij R1_ij R2_ij
-    cos_full = (np.einsum("...ij,...ij->...", R1, R2) - 1.0) / 2.0
+    cos_full = (np.sum(R1 * R2, axis=(-2, -1)) - 1.0) / 2.0
     y1, y2 = R1[..., :, 1], R2[..., :, 1]
     cos_y = np.sum(y1 * y2, axis=-1) / (np.linalg.norm(y1, axis=-1) * np.linalg.norm(y2, axis=-1))
     cos = np.where(np.asarray(symmetric, dtype=bool), cos_y, cos_full)

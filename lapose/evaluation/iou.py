@@ -31,7 +31,7 @@ def posed_corners(RT: np.ndarray, scales: np.ndarray) -> np.ndarray:
     scales = np.asarray(scales, dtype=np.float64)
     signs = box_corners(np.ones(3)) * 2.0  # (8, 3) of ±1
     local = 0.5 * signs * scales[..., None, :]  # (..., 8, 3)
-    return np.einsum("...ij,...kj->...ki", RT[..., :3, :3], local) + RT[..., None, :3, 3]
+    return local @ np.swapaxes(RT[..., :3, :3], -1, -2) + RT[..., None, :3, 3]
 
 
 def _interval_iou(lo1: np.ndarray, hi1: np.ndarray, lo2: np.ndarray, hi2: np.ndarray) -> np.ndarray:

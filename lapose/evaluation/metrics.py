@@ -359,24 +359,11 @@ def _json_safe(value: Any) -> Any:
 
 
 def atomic_write_json(path: str | os.PathLike, data: Any) -> Path:
-    """Write ``data`` as JSON (NaN → null) atomically: temp file in the same folder, then os.replace."""
-    import tempfile
+    """Write ``data`` as indented JSON (NaN → null) atomically (temp file in the same folder, os.replace)."""
+    from lapose.formats.nocs_results import atomic_write_bytes
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def format_table(metrics: Mapping, pass_name: str = "norm", title: str | None = None) -> str:

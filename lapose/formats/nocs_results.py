@@ -36,7 +36,7 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import tempfile
+import uuid
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -251,19 +251,26 @@ def read_results(path: str | os.PathLike) -> list[dict]:
     return records
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically: a temp file in the same folder, fsync, then os.replace.
+
+    The temp file is created with ``open(..., "xb")``, so the result gets the usual umask
+    permissions; on any error the temp file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     try:
-        with os.fdopen(fd, "wb") as handle:
+        with open(tmp, "xb") as handle:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if tmp.exists():
+            tmp.unlink()
         raise
+    return path
 
 
 def _checked(records: Iterable[Mapping], source: str) -> list[dict]:
@@ -278,7 +285,7 @@ def write_results(path: str | os.PathLike, records: Iterable[Mapping]) -> Path:
     """
     path = Path(path)
     checked = _checked(records, f"write_results({path})")
-    _atomic_write_bytes(path, pickle.dumps(checked, protocol=pickle.HIGHEST_PROTOCOL))
+    atomic_write_bytes(path, pickle.dumps(checked, protocol=pickle.HIGHEST_PROTOCOL))
     return path
 
 
@@ -299,7 +306,7 @@ def write_results_folder(folder: str | os.PathLike, records: Iterable[Mapping],
     paths = []
     for name, record in zip(names, checked):
         target = folder / f"results_{name}.pkl"
-        _atomic_write_bytes(target, pickle.dumps(record, protocol=pickle.HIGHEST_PROTOCOL))
+        atomic_write_bytes(target, pickle.dumps(record, protocol=pickle.HIGHEST_PROTOCOL))
         paths.append(target)
     return paths
 
