@@ -23,6 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     det = p.add_argument_group("detections (one of; default: the bundled detector)")
     det.add_argument("--detections", help="COCO instance JSON with masks, or NOCS/DualPoseNet results pkl(s)")
     det.add_argument("--detector", help="instance-segmentation checkpoint from `lapose train-detector`")
+    det.add_argument("--gt-masks", action="store_true",
+                     help="use the ground-truth masks of a generated (NOCS-layout) sequence as detections")
     det.add_argument("--min-score", type=float, default=None,
                      help="drop detections below this score (default: 0 for files, 0.5 for the detector)")
     sc = p.add_argument_group("metric scale and smoothing")
@@ -85,12 +87,12 @@ def config_from_args(args: argparse.Namespace):
         raise ValueError("give either --camera or --fov, not both")
     if args.smooth < 0:
         raise ValueError(f"--smooth must be >= 0 frames, got {args.smooth}")
-    min_score = args.min_score if args.min_score is not None else (0.0 if args.detections else 0.5)
+    min_score = args.min_score if args.min_score is not None else (0.0 if args.detections or args.gt_masks else 0.5)
     if not 0.0 <= min_score <= 1.0:
         raise ValueError(f"--min-score must be in [0, 1], got {min_score}")
     return RunConfig(
         input=args.input, out=args.out, checkpoint=args.ckpt, scale_checkpoint=args.scale_ckpt,
-        detector=args.detector, detections=args.detections, camera=args.camera, fov=args.fov,
+        detector=args.detector, detections=args.detections, gt_masks=args.gt_masks, camera=args.camera, fov=args.fov,
         object_sizes=parse_object_sizes(args.object_size), track_sizes=parse_track_sizes(args.track_size),
         smooth_sigma=args.smooth, min_score=min_score, device=args.device, batch_size=args.batch_size,
         chunk_frames=args.chunk_frames, overlays=not args.no_overlays, video=not args.no_video,

@@ -424,3 +424,68 @@ def load_detections(path: str, frames: list[FrameRef]) -> DetectionSet:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DetectionsFormatError(f"{path}: not valid JSON ({exc}); expected COCO instance JSON or a NOCS pkl")
     return _load_coco(path, data, frames)
+
+
+# ---------------------------------------------------------------------------- GT masks
+def gt_prefix(ref: FrameRef) -> str | None:
+    """NOCS-layout prefix holding this frame's ground-truth mask and meta, or None.
+
+    Looked for beside the frame (``0003_color.png`` → ``0003_mask.png``) and in a sibling
+    ``nocs/`` folder (the ``lapose data sequence`` layout: ``frames/000003.png`` →
+    ``nocs/000003_mask.png``).
+    """
+    if ref.video_frame is not None:
+        return None
+    folder = os.path.dirname(os.path.abspath(ref.path))
+    stem = re.sub(r"_color$", "", os.path.splitext(os.path.basename(ref.path))[0])
+    for base in (folder, os.path.join(os.path.dirname(folder), "nocs")):
+        prefix = os.path.join(base, stem)
+        if os.path.isfile(prefix + "_mask.png") and os.path.isfile(prefix + "_meta.txt"):
+            return prefix
+    return None
+
+
+def gt_label_extras(label: dict) -> dict:
+    """NOCS results ``gt_*`` fields from a ``_label.pkl`` (poses = sRT, extents of unit diagonal)."""
+    scales = np.asarray(label["size"], np.float64).reshape(-1, 3)
+    if not np.all(np.linalg.norm(scales, axis=1) > 0):  # train labels without 'size'
+        return {}
+    return {"gt_class_ids": np.asarray(label["class_ids"], np.int64),
+            "gt_RTs": np.asarray(label["poses"], np.float64).reshape(-1, 4, 4),
+            "gt_scales": scales,
+            "gt_handle_visibility": np.asarray(label.get("handle_visibility", np.ones(len(scales))), np.int64),
+            "gt_bboxes": np.asarray(label["bboxes"], np.int64).reshape(-1, 4)}
+
+
+def load_gt_detections(frames: list[FrameRef]) -> DetectionSet:
+    """Detections from the ground-truth masks of a NOCS-layout sequence (score 1, distractors skipped).
+
+    The ``_label.pkl`` poses, when present, become the NOCS export's ``gt_*`` fields, so the
+    run can be scored with ``lapose metrics``.  Raises ``ValueError`` when no frame has GT.
+    """
+    from lapose.formats import nocs_dataset as nd
+
+    loaders, extras = {}, {}
+    for ref in frames:
+        prefix = gt_prefix(ref)
+        if prefix is None:
+            continue
+
+        def load(prefix=prefix) -> list[InstanceDetection]:
+            mask = nd.read_mask(prefix + "_mask.png")
+            out = []
+            for row in nd.read_meta(prefix + "_meta.txt"):
+                if not 1 <= row.cls_id <= len(CATEGORIES):
+                    continue
+                m = mask == row.inst_id
+                bbox = mask_to_bbox(m)
+                if bbox is not None:
+                    out.append(InstanceDetection(int(row.cls_id), bbox, m, 1.0))
+            return out
+        loaders[ref.index] = load
+        if os.path.isfile(prefix + "_label.pkl"):
+            extras[ref.index] = gt_label_extras(nd.read_label(prefix + "_label.pkl"))
+    if not loaders:
+        raise ValueError("--gt-masks: no frame has a ground-truth <name>_mask.png and <name>_meta.txt beside it "
+                         "or in a sibling nocs/ folder")
+    return DetectionSet("gt-masks", "gt", loaders, extras)

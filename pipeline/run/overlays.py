@@ -56,9 +56,10 @@ def draw_instance(image: np.ndarray, inst: PoseInstance, K: np.ndarray, thicknes
                         _AXIS_COLOURS_RGB[axis], thickness, cv2.LINE_AA, tipLength=0.15)
     if label:
         text = f"#{inst.track_id} {inst.category} {inst.score:.2f}"
+        font = float(np.clip(image.shape[1] / 1400.0, 0.3, 0.8))  # readable on small and large frames
         org = (int(corners[:, 0].min()), max(12, int(corners[:, 1].min()) - 4))
-        cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+        cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, font, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, font, colour, 1, cv2.LINE_AA)
 
 
 def draw_frame(rgb: np.ndarray, poses: FramePoses) -> np.ndarray:

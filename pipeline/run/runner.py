@@ -31,7 +31,7 @@ from lapose.formats.poses import FramePoses, ModelInfo, PoseInstance, write_pose
 
 from . import exports, overlays
 from .camera import CameraModel, check_size, resolve_camera
-from .detections import DetectionSet, InstanceDetection, load_detections
+from .detections import DetectionSet, InstanceDetection, load_detections, load_gt_detections
 from .inputs import FrameReader, FrameReadError, FrameRef, frame_size, list_frames
 from .manifest import RunManifest, atomic_write_bytes, atomic_write_json, file_sha256, prepare_output
 from .scale import KnownSize, track_scale
@@ -47,7 +47,8 @@ DEFAULT_POSE_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "lapose_def
 DEFAULT_DETECTOR_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "detector_default.pt",)
 
 DETECTIONS_HELP = ("give --detections FILE (COCO instance JSON with masks, or a NOCS/DualPoseNet results pkl "
-                   "or folder of them), or --detector CKPT (train one with `lapose train-detector --data DIR "
+                   "or folder of them), --gt-masks (generated sequences), or --detector CKPT (train one with "
+                   "`lapose train-detector --data DIR "
                    "--out DIR`)")
 
 
@@ -82,6 +83,7 @@ class RunConfig:
     scale_checkpoint: str | None = None
     detector: str | None = None
     detections: str | None = None
+    gt_masks: bool = False
     camera: str | None = None
     fov: float | None = None
     object_sizes: dict[str, KnownSize] = field(default_factory=dict)
@@ -315,8 +317,8 @@ class PreparedRun:
 
 def prepare_run(cfg: RunConfig) -> PreparedRun:
     """Check every input of ``cfg`` and resolve defaults; raises before any output is written."""
-    if cfg.detections is not None and cfg.detector is not None:
-        raise ValueError("give either --detections or --detector, not both")
+    if sum([cfg.detections is not None, cfg.detector is not None, cfg.gt_masks]) > 1:
+        raise ValueError("give only one of --detections, --detector and --gt-masks")
     if cfg.chunk_frames < 1 or cfg.batch_size < 1:
         raise ValueError("--chunk-frames and --batch-size must be at least 1")
     frames = list_frames(cfg.input)
@@ -325,7 +327,9 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
     camera = resolve_camera(cfg.camera, cfg.fov, cfg.input, size)
     detections = None
     detector_ckpt = None
-    if cfg.detections is not None:
+    if cfg.gt_masks:
+        detections = load_gt_detections(frames)
+    elif cfg.detections is not None:
         detections = load_detections(cfg.detections, frames)
         if detections.frame_size is not None and detections.frame_size != size:
             raise ValueError(f"detections {cfg.detections!r} have {detections.frame_size[0]}x"
@@ -343,8 +347,9 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         "input": os.path.abspath(cfg.input) if "*" not in cfg.input else cfg.input,
         "frames": len(frames),
         "camera": camera.to_dict(),
-        "detections": None if detections is None else {"path": os.path.abspath(cfg.detections),
-                                                        "sha256": file_sha256(cfg.detections)},
+        "detections": None if cfg.detections is None else {"path": os.path.abspath(cfg.detections),
+                                                            "sha256": file_sha256(cfg.detections)},
+        "gt_masks": cfg.gt_masks,
         "detector": None if detector_ckpt is None else {"path": os.path.abspath(detector_ckpt),
                                                         "sha256": file_sha256(detector_ckpt)},
         "model": {"path": os.path.abspath(checkpoint), "sha256": file_sha256(checkpoint)},

@@ -16,10 +16,13 @@ import numpy as np
 @dataclass(frozen=True)
 class TrackerConfig:
     """``min_iou``: least overlap (mask IoU, or box IoU without masks) to continue a track;
-    ``max_gap``: frames a track may go unmatched before it ends."""
+    ``max_gap``: frames a track may go unmatched before it ends; ``max_centre_shift``: for
+    pairs left unmatched by overlap (fast camera motion), the largest box-centre shift, in
+    units of the track's box diagonal, that still continues a track of the same category."""
 
     min_iou: float = 0.3
     max_gap: int = 10
+    max_centre_shift: float = 1.0
 
 
 @dataclass
@@ -59,6 +62,13 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     return inter / union if union else 0.0
 
 
+def _centre_shift(track: _Track, det: TrackInput) -> float:
+    """Box-centre distance in units of the track's box diagonal."""
+    a, b = np.asarray(track.bbox, float), np.asarray(det.bbox, float)
+    ca, cb = (a[:2] + a[2:]) / 2, (b[:2] + b[2:]) / 2
+    return float(np.linalg.norm(ca - cb) / max(np.linalg.norm(a[2:] - a[:2]), 1.0))
+
+
 def _overlap(track: _Track, det: TrackInput) -> float:
     if track.mask is not None and det.mask is not None and track.mask.shape == det.mask.shape:
         return mask_iou(track.mask, det.mask)
@@ -86,9 +96,20 @@ class Tracker:
             if trk_idx:
                 iou = np.array([[_overlap(live[j], detections[i]) for j in trk_idx] for i in det_idx])
                 rows, cols = linear_sum_assignment(-iou)
+                taken = set()
                 for r, c in zip(rows, cols):
                     if iou[r, c] >= self.config.min_iou:
                         ids[det_idx[r]] = live[trk_idx[c]].track_id
+                        taken.add(c)
+                # Second pass on what overlap left: nearest box centres (fast motion, sparse frames).
+                free_d = [r for r in range(len(det_idx)) if ids[det_idx[r]] == -1]
+                free_t = [c for c in range(len(trk_idx)) if c not in taken]
+                if free_d and free_t:
+                    dist = np.array([[_centre_shift(live[trk_idx[c]], detections[det_idx[r]]) for c in free_t]
+                                     for r in free_d])
+                    for r, c in zip(*linear_sum_assignment(dist)):
+                        if dist[r, c] <= self.config.max_centre_shift:
+                            ids[det_idx[free_d[r]]] = live[trk_idx[free_t[c]]].track_id
         # Unmatched detections start tracks, highest score first, so ids do not depend on file order ties.
         order = sorted(range(len(detections)), key=lambda i: (-detections[i].score, i))
         for i in order:

@@ -96,3 +96,12 @@ def test_smoothing_reduces_jitter_and_respects_symmetry():
     assert y_err(R_naive).mean() > y_err(R_s).mean()
     same_R, same_t = smooth_track(frames, noisy_R, t, sigma=0.0, symmetric=True)
     assert np.array_equal(same_R, noisy_R) and np.array_equal(same_t, t)
+
+
+def test_fast_motion_without_overlap_continues_by_centre_distance():
+    frames = [[_box(10, 10), _box(200, 10, cid=6)], [_box(32, 10), _box(200, 12, cid=6)], [_box(300, 200)]]
+    ids = track_sequence(frames)
+    assert ids[1] == [1, 2]            # 22 px jump, no overlap, still track 1
+    assert ids[2] == [3]               # far away: a new object
+    strict = track_sequence(frames, config=TrackerConfig(max_centre_shift=0.0))
+    assert strict[1][0] == 3

@@ -1,0 +1,76 @@
+"""Training samples for the detector from a NOCS-layout dataset (``lapose data generate`` output).
+
+Each image prefix gives ``<prefix>_color.png`` (RGB), ``<prefix>_mask.png`` (instance id per
+pixel, 255 = background) and ``<prefix>_meta.txt`` (``inst_id cls_id ...``; cls_id 0 =
+distractor, not a target).  Targets are in torchvision's detection format.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from lapose.formats import nocs_dataset as nd
+
+
+def find_prefixes(root: str | os.PathLike) -> list[str]:
+    """Every ``*_color.png`` prefix under ``root`` that also has a mask and a meta file, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"detector training data {root} does not exist")
+    out = []
+    for color in sorted(root.rglob("*_color.png")):
+        prefix = str(color)[: -len("_color.png")]
+        if os.path.exists(prefix + "_mask.png") and os.path.exists(prefix + "_meta.txt"):
+            out.append(prefix)
+    if not out:
+        raise ValueError(f"{root} holds no NOCS-layout images (<id>_color.png with _mask.png and _meta.txt)")
+    return out
+
+
+def load_targets(prefix: str) -> tuple[np.ndarray, list[tuple[int, np.ndarray]]]:
+    """(RGB uint8 image, [(NOCS class id, bool mask), ...]) of one prefix; distractors and empty masks skipped."""
+    rgb = nd.read_color(prefix + "_color.png")
+    mask = nd.read_mask(prefix + "_mask.png")
+    instances = []
+    for row in nd.read_meta(prefix + "_meta.txt"):
+        if not 1 <= row.cls_id <= 6:
+            continue
+        m = mask == row.inst_id
+        if m.sum() >= 16:
+            instances.append((int(row.cls_id), m))
+    return rgb, instances
+
+
+class DetectionDataset:
+    """torch-style dataset: ``(image (3, H, W) float in [0, 1], target dict)`` with random horizontal flips."""
+
+    def __init__(self, prefixes: list[str], train: bool = True, seed: int = 0) -> None:
+        self.prefixes = list(prefixes)
+        self.train = train
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return len(self.prefixes)
+
+    def __getitem__(self, index: int):
+        import torch
+
+        rgb, instances = load_targets(self.prefixes[index])
+        masks = np.array([m for _, m in instances], dtype=np.uint8).reshape(-1, *rgb.shape[:2])
+        if self.train and self.rng.random() < 0.5:
+            rgb, masks = rgb[:, ::-1], masks[:, :, ::-1]
+        boxes = []
+        for m in masks:
+            ys, xs = np.nonzero(m)
+            boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+        image = torch.as_tensor(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
+        target = {"boxes": torch.as_tensor(np.array(boxes, np.float32).reshape(-1, 4)),
+                  "labels": torch.as_tensor([c for c, _ in instances], dtype=torch.int64),
+                  "masks": torch.as_tensor(np.ascontiguousarray(masks))}
+        return image, target
+
+
+def collate(batch):
+    return tuple(zip(*batch))

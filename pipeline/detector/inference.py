@@ -1,0 +1,98 @@
+"""Detector checkpoints and inference: frames → per-frame instance detections."""
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from lapose import __version__
+from lapose.geometry import mask_to_bbox
+
+from .model import DetectorConfig, build_maskrcnn
+
+CHECKPOINT_FORMAT = "lapose-detector"
+CHECKPOINT_VERSION = 1
+
+
+def save_detector_checkpoint(path: str | os.PathLike, model, config: DetectorConfig, metrics: dict | None = None,
+                             extra: dict | None = None, half: bool = True) -> None:
+    """Save weights (float16 by default, halving the file) + config atomically."""
+    import torch
+
+    from pipeline.run.manifest import atomic_write_bytes
+
+    state = {k: (v.half() if half and v.is_floating_point() else v).cpu() for k, v in model.state_dict().items()}
+    obj = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "lapose_version": __version__,
+           "config": config.to_dict(), "state_dict": state, "metrics": metrics or {}, "extra": extra or {}}
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_detector_checkpoint(path: str | os.PathLike, device: str = "cpu"):
+    """(model in eval mode, config, checkpoint dict); ``ValueError`` for a file that is not a detector checkpoint."""
+    import torch
+
+    try:
+        obj = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # pickle / zip errors on foreign files
+        raise ValueError(f"{path} is not a lapose detector checkpoint ({type(exc).__name__}: {str(exc)[:120]})") from exc
+    if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
+        fmt = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
+        raise ValueError(f"{path} is not a lapose detector checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})")
+    config = DetectorConfig.from_dict(obj["config"])
+    model = build_maskrcnn(config)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in obj["state_dict"].items()}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ValueError(f"{path}: weights do not match the detector config ({str(exc)[:200]})") from exc
+    return model.to(device).eval(), config, obj
+
+
+@dataclass
+class Detector:
+    """Batched Mask R-CNN inference.
+
+    ``score_threshold``: detections below it are dropped; ``mask_threshold``: soft-mask cut-off.
+    """
+
+    model: object
+    config: DetectorConfig
+    device: str = "cpu"
+    score_threshold: float = 0.05
+    mask_threshold: float = 0.5
+    batch_size: int = 4
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, device: str = "cpu", **kwargs) -> "Detector":
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"detector checkpoint {os.fspath(path)!r} does not exist")
+        model, config, _ = load_detector_checkpoint(path, device)
+        return cls(model, config, device, **kwargs)
+
+    def detect(self, images: Sequence[np.ndarray]):
+        """Instances of each (H, W, 3) uint8 RGB image: list (per image) of ``InstanceDetection``."""
+        import torch
+
+        from pipeline.run.detections import InstanceDetection
+
+        out = []
+        with torch.no_grad():
+            for start in range(0, len(images), self.batch_size):
+                batch = [torch.as_tensor(np.ascontiguousarray(im), device=self.device).permute(2, 0, 1).float() / 255.0
+                         for im in images[start:start + self.batch_size]]
+                for res in self.model(batch):
+                    dets = []
+                    keep = res["scores"] >= self.score_threshold
+                    masks = (res["masks"][keep, 0] >= self.mask_threshold).cpu().numpy()
+                    for label, score, mask in zip(res["labels"][keep].tolist(), res["scores"][keep].tolist(), masks):
+                        bbox = mask_to_bbox(mask)
+                        if bbox is None or not 1 <= label <= 6:
+                            continue
+                        dets.append(InstanceDetection(int(label), bbox, mask, float(score)))
+                    out.append(dets)
+        return out

@@ -1,0 +1,201 @@
+"""``lapose train-detector``: train the Mask R-CNN on generated data and measure it on held-out images.
+
+Training is plain SGD with momentum, linear warm-up and cosine decay.  A fixed fraction of
+the images (chosen by seed) is held out; the report gives mask AP at IoU 0.5 per category
+on them (VOC all-point interpolation), plus precision/recall at score 0.5.  The checkpoint
+(``OUT/detector.pt``, float16 weights) and ``OUT/eval.json`` are written atomically;
+``OUT/train_log.jsonl`` gets one line per logged step.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lapose.categories import CATEGORIES
+
+from .data import DetectionDataset, collate, find_prefixes, load_targets
+from .inference import Detector, save_detector_checkpoint
+from .model import DetectorConfig, build_maskrcnn
+
+LOG = logging.getLogger("lapose.detector")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str
+    out: str
+    epochs: int = 10
+    batch_size: int = 4
+    lr: float = 0.01
+    image_size: int = 320
+    val_fraction: float = 0.15
+    max_minutes: float | None = None
+    seed: int = 0
+    device: str = "cpu"
+    workers: int = 0
+    model: DetectorConfig = field(default_factory=DetectorConfig)
+
+
+@dataclass
+class TrainReport:
+    checkpoint: str
+    train_images: int
+    val_images: int
+    steps: int
+    seconds: float
+    metrics: dict
+
+    def text(self) -> str:
+        m = self.metrics
+        lines = [f"detector: {self.steps} steps on {self.train_images} images in {self.seconds / 60:.1f} min -> "
+                 f"{self.checkpoint}",
+                 f"  held-out ({self.val_images} images): mask AP50 {m.get('mask_ap50', float('nan')):.3f}, "
+                 f"precision {m.get('precision', float('nan')):.3f}, recall {m.get('recall', float('nan')):.3f} "
+                 f"at score >= 0.5"]
+        per = m.get("per_category_ap50", {})
+        if per:
+            lines.append("  AP50 per category: " + ", ".join(f"{k} {v:.2f}" for k, v in per.items()))
+        return "\n".join(lines)
+
+
+def _mask_iou_matrix(pred: list[np.ndarray], gt: list[np.ndarray]) -> np.ndarray:
+    if not pred or not gt:
+        return np.zeros((len(pred), len(gt)))
+    P = np.array([p.reshape(-1) for p in pred], np.float32)
+    G = np.array([g.reshape(-1) for g in gt], np.float32)
+    inter = P @ G.T
+    union = P.sum(1)[:, None] + G.sum(1)[None, :] - inter
+    return inter / np.maximum(union, 1)
+
+
+def _voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
+    r = np.concatenate([[0.0], recall, [1.0]])
+    p = np.concatenate([[0.0], precision, [0.0]])
+    for i in range(len(p) - 2, -1, -1):
+        p[i] = max(p[i], p[i + 1])
+    idx = np.flatnonzero(r[1:] != r[:-1])
+    return float(np.sum((r[idx + 1] - r[idx]) * p[idx + 1]))
+
+
+def evaluate_detector(detector: Detector, prefixes: list[str], iou: float = 0.5) -> dict:
+    """Mask AP@``iou`` per category and precision/recall at score ≥ 0.5 on ``prefixes``."""
+    scored: dict[int, list[tuple[float, bool]]] = {c: [] for c in range(1, 7)}
+    n_gt = {c: 0 for c in range(1, 7)}
+    tp = fp = 0
+    for prefix in prefixes:
+        rgb, gts = load_targets(prefix)
+        dets = detector.detect([rgb])[0]
+        for c in range(1, 7):
+            g = [m for cid, m in gts if cid == c]
+            d = sorted([x for x in dets if x.class_id == c], key=lambda x: -x.score)
+            n_gt[c] += len(g)
+            ious = _mask_iou_matrix([x.mask for x in d], g)
+            used: set[int] = set()
+            # Greedy in score order (as COCO/VOC): each GT matches at most one detection.
+            for i, det in enumerate(d):
+                free = [k for k in np.argsort(-ious[i]) if k not in used and ious[i, k] >= iou] if g else []
+                hit = bool(free)
+                if hit:
+                    used.add(int(free[0]))
+                scored[c].append((det.score, hit))
+                if det.score >= 0.5:
+                    tp, fp = tp + hit, fp + (not hit)
+    per = {}
+    for c in range(1, 7):
+        if n_gt[c] == 0:
+            continue
+        items = sorted(scored[c], key=lambda x: -x[0])
+        hits = np.array([h for _, h in items], bool)
+        ctp, cfp = np.cumsum(hits), np.cumsum(~hits)
+        recall = ctp / n_gt[c] if len(hits) else np.zeros(0)
+        precision = ctp / np.maximum(ctp + cfp, 1) if len(hits) else np.zeros(0)
+        per[CATEGORIES[c - 1]] = _voc_ap(recall, precision)
+    return {"mask_ap50": float(np.mean(list(per.values()))) if per else float("nan"),
+            "per_category_ap50": per, "precision": tp / max(tp + fp, 1), "recall": tp / max(sum(n_gt.values()), 1),
+            "images": len(prefixes), "instances": int(sum(n_gt.values()))}
+
+
+def split_prefixes(prefixes: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Deterministic train/val split by seed."""
+    order = np.random.default_rng(seed).permutation(len(prefixes))
+    n_val = int(round(len(prefixes) * val_fraction)) if len(prefixes) > 1 else 0
+    val = sorted(prefixes[i] for i in order[:n_val])
+    train = sorted(prefixes[i] for i in order[n_val:])
+    return train, val
+
+
+def train_detector(cfg: TrainConfig) -> TrainReport:
+    """Train, evaluate on the held-out images, write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from pipeline.run.manifest import atomic_write_json
+
+    if cfg.epochs < 1 or cfg.batch_size < 1 or not 0.0 <= cfg.val_fraction < 1.0:
+        raise ValueError("--epochs and --batch-size must be >= 1 and --val-fraction in [0, 1)")
+    prefixes = find_prefixes(cfg.data)
+    train, val = split_prefixes(prefixes, cfg.val_fraction, cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size,
+                                  "max_size": max(cfg.model.max_size, 2 * cfg.image_size)})
+    model = build_maskrcnn(model_cfg).to(cfg.device)
+    loader = DataLoader(DetectionDataset(train, train=True, seed=cfg.seed), batch_size=cfg.batch_size, shuffle=True,
+                        collate_fn=collate, num_workers=cfg.workers,
+                        generator=torch.Generator().manual_seed(cfg.seed))
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
+    total = cfg.epochs * max(1, len(loader))
+    warmup = min(200, total // 10 + 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: (s + 1) / warmup if s < warmup else 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup))))
+    start = time.perf_counter()
+    step = 0
+    log_lines = []
+    stop = False
+    for epoch in range(cfg.epochs):
+        model.train()
+        for images, targets in loader:
+            images = [im.to(cfg.device) for im in images]
+            targets = [{k: v.to(cfg.device) for k, v in t.items()} for t in targets]
+            losses = model(images, targets)
+            loss = sum(losses.values())
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"detector training diverged at step {step} (loss {float(loss)}); lower --lr")
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            opt.step()
+            sched.step()
+            step += 1
+            if step % 20 == 0 or step == 1:
+                entry = {"step": step, "epoch": epoch, "loss": float(loss), "lr": opt.param_groups[0]["lr"],
+                         **{k: round(float(v), 4) for k, v in losses.items()},
+                         "minutes": (time.perf_counter() - start) / 60}
+                log_lines.append(json.dumps(entry))
+                LOG.info("step %d epoch %d loss %.3f", step, epoch, float(loss))
+            if cfg.max_minutes is not None and time.perf_counter() - start > 60 * cfg.max_minutes:
+                stop = True
+                break
+        if stop:
+            break
+    seconds = time.perf_counter() - start
+    model.eval()
+    ckpt = out / "detector.pt"
+    detector = Detector(model, model_cfg, cfg.device)
+    metrics = evaluate_detector(detector, val) if val else {}
+    extra = {"train_images": len(train), "val_images": len(val), "steps": step, "seconds": seconds,
+             "data": str(Path(cfg.data).resolve()), "seed": cfg.seed}
+    save_detector_checkpoint(ckpt, model, model_cfg, metrics, extra)
+    atomic_write_json(out / "eval.json", {"metrics": metrics, **extra})
+    from pipeline.run.manifest import atomic_write_bytes
+
+    atomic_write_bytes(out / "train_log.jsonl", ("\n".join(log_lines) + "\n").encode())
+    return TrainReport(str(ckpt), len(train), len(val), step, seconds, metrics)
