@@ -126,7 +126,10 @@ class LAPOSE_OT_export_training(bpy.types.Operator):
     directory: StringProperty(name="Dataset root", subtype="DIR_PATH")
     only_reviewed: BoolProperty(name="Only reviewed frames", default=True,
                                 description="Export frames whose every instance is verified or corrected")
-    split: StringProperty(name="Split", default="train")
+    split: EnumProperty(name="Split", items=[("train", "train", ""), ("val", "val", ""), ("test", "test", "")],
+                        default="train")
+    sequence: StringProperty(name="Sequence", default="",
+                             description="Sub-folder name of the samples (empty: the poses file's folder name)")
     proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="MESH")
 
     @classmethod
@@ -143,7 +146,7 @@ class LAPOSE_OT_export_training(bpy.types.Operator):
             return {"CANCELLED"}
         try:
             written = exporter.export_training(context.scene, self.directory, self.only_reviewed, self.split,
-                                               self.proxy_shape)
+                                               self.proxy_shape, self.sequence)
         except (ValueError, FileNotFoundError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -205,16 +205,28 @@ def _read_footage_rgb(path: str) -> np.ndarray:
     return np.clip(np.rint(px.reshape(h, w, 4)[::-1, :, :3] * 255.0), 0, 255).astype(np.uint8)
 
 
+def _sequence_name(src: str) -> str:
+    name = Path(src).resolve().parent.name if src else "sequence"
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name) or "sequence"
+
+
 def export_training(scene, directory: str, only_reviewed: bool = True, split: str = "train",
-                    shape: str = "MESH") -> list[str]:
+                    shape: str = "MESH", sequence: str = "") -> list[str]:
     """Write NOCS-layout samples (color, coord, mask, depth, meta, label) for reviewed frames.
 
     A frame is exported when every instance in it is verified or corrected (``only_reviewed``), so
     no object in a training image goes unlabelled.  Each instance's NOCS map and mask are rendered
-    with Cycles on the CPU from the category proxy mesh (NOCS-normalised as the generator's
-    shapes), stretched to the instance's normalised size, at its corrected pose.  Depth is the
-    proxies' z-depth (metres), 0 elsewhere.  Returns the written image prefixes (root-relative).
+    with Cycles on the CPU from the category proxy mesh (the generator's shape, NOCS-normalised),
+    stretched to the instance's normalised size, at its corrected pose; the label scale is the
+    unit-diagonal one (``d·‖s_norm‖``), so NOCS coordinates stay in the unit-diagonal box.  Depth is
+    the proxies' z-depth (metres), 0 elsewhere.  Image prefixes are ``<split>/<sequence>/<frame>``
+    (sequence: the poses file's folder name unless given).  As the generator does, the proxies'
+    surface points go to ``obj_models/synth_<split>.pkl`` (merged) and mugs get an identity
+    ``mug_meta`` entry.  Returns the written prefixes (root-relative).
     """
+    import pickle
+
+    from . import proxy_meshes
     from ._lapose.formats import nocs_dataset as layout
     from ._lapose.formats import png
 
@@ -224,11 +236,20 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     spec = bio.footage(scene)
     if spec is not None and spec["kind"] == "MOVIE":
         raise ValueError("training export needs image footage (a folder of frames); this import uses a movie")
+    if split not in ("train", "test", "val"):
+        raise ValueError(f"split must be train, test or val, got {split!r}")
     rec0 = records[0]
     intr = Intrinsics.from_K(np.asarray(rec0["K"]), rec0["width"], rec0["height"])
+    camera_file = root / layout.CAMERA_FILE
+    if camera_file.exists():
+        existing = layout.read_camera(camera_file)
+        if existing.width != intr.width or existing.height != intr.height or np.abs(existing.K - intr.K).max() > 1e-6:
+            raise ValueError(f"{camera_file} holds other intrinsics ({existing.K.tolist()}); "
+                             "a NOCS-layout root has one camera: export into another folder")
+    seq = sequence or _sequence_name(src)
     data_scene = _data_scene(scene, intr)
     nocs_mat, id_mat = _nocs_material(), _id_depth_material()
-    written = []
+    written, models = [], {}
     tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
     try:
         for rec in records:
@@ -243,17 +264,23 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
                 image_path = Path(src).parent / image_path
             if not image_path.exists():
                 raise FileNotFoundError(f"frame {frame}: footage image {image_path} not found")
-            objs = []
+            objs, units = [], []
             for k, inst in enumerate(insts):
-                vertices, faces = _proxy_geometry(inst.category, shape)
+                vertices, faces = proxy_meshes.proxy_geometry(inst.category, shape)
                 extent = 2.0 * np.abs(vertices).max(axis=0)
-                nocs_vertices = vertices * (inst.s_norm / extent)   # NOCS coords of the stretched proxy
+                norm = float(np.linalg.norm(inst.s_norm))
+                s_unit, d_unit = inst.s_norm / norm, inst.d * norm      # unit-diagonal NOCS box
+                nocs_vertices = vertices * (s_unit / extent)           # NOCS coords of the stretched proxy
                 mesh = _mesh(f"nocs {frame} {k}", nocs_vertices, faces)
                 obj = bpy.data.objects.new(mesh.name, mesh)
-                obj["lapose_inst_id"] = float(k + 1) / 255.0 * 255.0   # id as a float, exact
-                obj.matrix_world = _cv_pose_to_world(scene, inst.R, inst.t, inst.d)
+                obj["lapose_inst_id"] = float(k + 1)
+                obj.matrix_world = _cv_pose_to_world(scene, inst.R, inst.t, d_unit)
                 data_scene.collection.objects.link(obj)
                 objs.append((obj, mesh))
+                units.append((s_unit, d_unit))
+                name = proxy_meshes.proxy_model_name(inst.category, shape)
+                if name not in models:
+                    models[name] = proxy_meshes.sample_surface(vertices, faces).astype(np.float32)
             for obj, mesh in objs:
                 mesh.materials.clear()
                 mesh.materials.append(nocs_mat)
@@ -270,7 +297,7 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             depth = np.where(hit, id_px[..., 1], 0.0)
             nocs = nocs_px[..., :3] - 0.5
             mask = ids.astype(np.uint8)
-            prefix_rel = f"{split}/{frame:06d}"
+            prefix_rel = f"{split}/{seq}/{frame:06d}"
             prefix = root / prefix_rel
             prefix.parent.mkdir(parents=True, exist_ok=True)
             files = layout.image_files(prefix)
@@ -279,26 +306,37 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
                 layout.encode_coord_png(nocs, mask != layout.BACKGROUND_ID)))
             layout.atomic_write_bytes(files["mask"], png.encode_png(mask))
             layout.atomic_write_bytes(files["depth"], png.encode_png(layout.depth_to_mm(depth)))
-            kept = [(k + 1, inst) for k, inst in enumerate(insts) if (ids == k + 1).any()]
-            layout.write_meta(files["meta"], [layout.MetaRow(k, category_info(i.category).class_id,
-                                                             f"lapose_proxy_{i.category}") for k, i in kept])
-            boxes = [mask_to_bbox(ids == k) for k, _ in kept]
+            kept = [(k + 1, inst, units[k]) for k, inst in enumerate(insts) if (ids == k + 1).any()]
+            names = [proxy_meshes.proxy_model_name(i.category, shape) for _, i, _ in kept]
+            layout.write_meta(files["meta"], [layout.MetaRow(k, category_info(i.category).class_id, n)
+                                              for (k, i, _), n in zip(kept, names)])
             label = layout.make_label(
-                class_ids=[category_info(i.category).class_id for _, i in kept],
-                instance_ids=[k for k, _ in kept],
-                model_list=[f"lapose_proxy_{i.category}" for _, i in kept],
-                bboxes=np.asarray(boxes, dtype=np.int64).reshape(len(kept), 4),
-                scales=[i.d for _, i in kept], rotations=[i.R for _, i in kept],
-                translations=[i.t for _, i in kept],
-                handle_visibility=[int(i.handle_visible is not False) for _, i in kept],
-                sizes=[i.s_norm for _, i in kept])
+                class_ids=[category_info(i.category).class_id for _, i, _ in kept],
+                instance_ids=[k for k, _, _ in kept], model_list=names,
+                bboxes=np.asarray([mask_to_bbox(ids == k) for k, _, _ in kept], dtype=np.int64).reshape(len(kept), 4),
+                scales=[u[1] for _, _, u in kept], rotations=[i.R for _, i, _ in kept],
+                translations=[i.t for _, i, _ in kept],
+                handle_visibility=[int(i.handle_visible is not False) for _, i, _ in kept],
+                sizes=[u[0] for _, _, u in kept])
             layout.write_label(files["label"], label)
             written.append(prefix_rel)
         if written:
-            layout.write_camera(root / layout.CAMERA_FILE, intr)
+            layout.write_camera(camera_file, intr)
             listed = layout.list_file(root, split)
             previous = layout.read_list(listed) if os.path.exists(listed) else []
             layout.write_list(listed, sorted(set(previous) | set(written)))
+            # Object models as the generator writes them (obj_models/synth_<split>.pkl, mug_meta.pkl).
+            models_path = root / "obj_models" / f"synth_{split}.pkl"
+            merged = {}
+            if models_path.exists():
+                with open(models_path, "rb") as fh:
+                    merged = pickle.load(fh)
+            merged.update(models)
+            layout.atomic_write_bytes(models_path, pickle.dumps(dict(sorted(merged.items())),
+                                                                protocol=layout.PICKLE_PROTOCOL))
+            meta = layout.read_mug_meta(layout.mug_meta_path(root))
+            meta.update({name: (np.zeros(3), 1.0) for name in models if name.startswith("mug_") or name.endswith("_mug")})
+            layout.write_mug_meta(layout.mug_meta_path(root), meta)
     finally:
         for obj in list(data_scene.objects):
             bpy.data.objects.remove(obj)
@@ -307,11 +345,6 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             os.unlink(os.path.join(tmp, name))
         os.rmdir(tmp)
     return written
-
-
-def _proxy_geometry(category: str, shape: str):
-    from . import proxy_meshes
-    return proxy_meshes.category_mesh(category) if shape == "MESH" else proxy_meshes.unit_box()
 
 
 def _mesh(name, vertices, faces) -> bpy.types.Mesh:

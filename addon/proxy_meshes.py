@@ -132,3 +132,32 @@ def category_mesh(category: str) -> tuple[np.ndarray, np.ndarray]:
     v, f = _raw_category_mesh(category)
     v, _, _ = normalise_points(v)
     return v, f
+
+
+def proxy_model_name(category: str, shape: str = "MESH") -> str:
+    """Model name of a proxy in NOCS-layout labels: the generator's shape id when the proxy is one."""
+    if shape == "MESH" and GENERATOR_MESHES.is_file():
+        with np.load(GENERATOR_MESHES, allow_pickle=False) as data:
+            key = f"{category}_shape_id"
+            if key in data:
+                return str(data[key])
+    return f"lapose_{'box' if shape == 'BOX' else 'proxy'}_{category}"
+
+
+def proxy_geometry(category: str, shape: str = "MESH") -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and triangles of the proxy ``shape`` ('MESH' or 'BOX') of ``category``."""
+    return category_mesh(category) if shape == "MESH" else unit_box()
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int = 1024, seed: int = 0) -> np.ndarray:
+    """(count, 3) points drawn uniformly by area on the triangle mesh (deterministic for a seed)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    tri = v[np.asarray(faces)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(tri), size=count, p=area / area.sum())
+    a, b = rng.random((2, count, 1))
+    flip = (a + b) > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    t = tri[pick]
+    return t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])

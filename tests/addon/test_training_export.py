@@ -38,7 +38,7 @@ def test_training_export_is_consistent(lp, tmp_path):
     root = tmp_path / "dataset"
     assert bpy.ops.lapose.export_training(directory=str(root)) == {"FINISHED"}
     prefixes = layout.read_list(layout.list_file(root, "train"))
-    assert prefixes == ["train/000000", "train/000002"]
+    assert prefixes == ["train/seq/000000", "train/seq/000002"]
     intr = layout.read_camera(root)
     poses = {f.frame: f for f in P.read_poses(path)}
     np.testing.assert_allclose(intr.K, poses[0].K)
@@ -53,7 +53,9 @@ def test_training_export_is_consistent(lp, tmp_path):
         assert label["class_ids"] == [category(i.category).class_id for i in insts]
         np.testing.assert_allclose(label["rotations"], [i.R for i in insts], atol=1e-6)
         np.testing.assert_allclose(label["translations"], [i.t for i in insts], atol=1e-6)
-        np.testing.assert_allclose(label["scales"], [i.d for i in insts], rtol=1e-6)
+        # Unit-diagonal NOCS: the label scale is d·‖s_norm‖ = ‖size‖, the label size s_norm/‖s_norm‖.
+        np.testing.assert_allclose(label["scales"], [np.linalg.norm(i.size) for i in insts], rtol=1e-6)
+        np.testing.assert_allclose(np.linalg.norm(label["size"], axis=1), 1.0, rtol=1e-6)
         for k, inst_id in enumerate(label["instance_ids"]):
             np.testing.assert_array_equal(label["bboxes"][k], mask_to_bbox(sample.instance_mask(inst_id)))
         residuals = consistency(sample, intr.K)
@@ -66,4 +68,22 @@ def test_training_export_is_consistent(lp, tmp_path):
     for item in scene.lapose.items:
         item.verified = True
     bpy.ops.lapose.export_training(directory=str(root))
-    assert layout.read_list(layout.list_file(root, "train")) == ["train/000000", "train/000001", "train/000002"]
+    assert layout.read_list(layout.list_file(root, "train")) == [f"train/seq/{f:06d}" for f in range(3)]
+    # Object models as the generator writes them; mugs get an identity mug_meta entry.
+    import pickle
+    with open(root / "obj_models" / "synth_train.pkl", "rb") as fh:
+        models = pickle.load(fh)
+    assert sorted(models) == sorted({m for p in layout.read_list(layout.list_file(root, "train"))
+                                     for m in layout.load_image(root / p).label["model_list"]})
+    assert all(v.shape == (1024, 3) and np.abs(v).max() <= 0.5 + 1e-6 for v in models.values())
+    mug = [m for m in models if m.startswith("mug") or m.endswith("mug")]
+    assert mug and all(np.all(layout.read_mug_meta(layout.mug_meta_path(root))[m][0] == 0) for m in mug)
+    # Another sequence with other intrinsics cannot go into the same root.
+    from addon_testdata import SMALL_K
+    from lapose.geometry import Intrinsics
+    other = write_sequence(tmp_path / "seq2", n_frames=1, K=Intrinsics(90.0, 90.0, 40.0, 30.0, 96, 72))
+    bpy.ops.import_scene.lapose_poses(filepath=other)
+    for item in bpy.context.scene.lapose.items:
+        item.verified = True
+    with pytest.raises(RuntimeError, match="other intrinsics"):
+        bpy.ops.lapose.export_training(directory=str(root))
