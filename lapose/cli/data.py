@@ -146,8 +146,10 @@ def run_sequence(args) -> int:
     from pipeline.synth.scene import SceneConfig
     from pipeline.synth.sequence import SequenceConfig, render_sequence
 
+    # Views from a little higher and closer than single images: the whole path must frame every object.
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), min_objects=args.objects,
-                        max_objects=args.objects, max_distractors=0)
+                        max_objects=args.objects, max_distractors=0, elevation_deg=(28.0, 55.0),
+                        distance_factor=(1.0, 1.08))
     config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,
                             objects=args.objects, split=args.split, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,

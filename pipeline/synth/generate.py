@@ -219,6 +219,13 @@ def _check_fingerprint(config: GenerateConfig) -> None:
         nd.write_camera(camera_path, config.scene.intrinsics)
 
 
+def _remove_empty(folder: str) -> None:
+    try:
+        os.rmdir(folder)
+    except OSError:
+        pass  # absent, or still holds a file of a concurrent run
+
+
 def _chunks(items: list[int], size: int) -> Iterable[list[int]]:
     for start in range(0, len(items), size):
         yield items[start:start + size]
@@ -266,6 +273,7 @@ def generate(config: GenerateConfig, on_progress: Callable[[dict], None] | None 
                     raise
     finally:
         bar(None)
+        _remove_empty(os.path.join(config.out, STAGING_DIR))
         manifest = finalise(config, seconds=time.perf_counter() - start, rendered=rendered)
     return manifest
 

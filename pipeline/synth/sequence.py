@@ -26,7 +26,7 @@ from lapose.categories import category
 from lapose.formats import nocs_dataset as nd
 
 from .generate import (PROGRESS_DIR, STAGING_DIR, ShapeLibrary, _append_record, _progress, _quiet_worker_init,
-                       check_blender, check_output_folder, read_records)
+                       _remove_empty, check_blender, check_output_folder, read_records)
 from .render import RenderConfig
 from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, look_target, sample_scene
 
@@ -191,6 +191,7 @@ def render_sequence(config: SequenceConfig) -> dict:
                         bar(record)
     finally:
         bar(None)
+        _remove_empty(os.path.join(config.out, STAGING_DIR))
     seconds = time.perf_counter() - start
     return finalise_sequence(config, spec, path, seconds, len(todo))
 
