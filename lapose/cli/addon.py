@@ -12,6 +12,7 @@ module (``bl_pkg/cli/blender_ext.py``, a standalone script).
 from __future__ import annotations
 
 import ast
+import importlib
 import importlib.util
 import os
 import shutil
@@ -177,6 +178,68 @@ def build_extension(out: str | os.PathLike, validate: bool = True) -> BuildResul
     return BuildResult(staging, zip_path, origin)
 
 
+def write_preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, proxy_shape: str = "BOX",
+                        preview_dir: str | os.PathLike | None = None, video: str | os.PathLike | None = None,
+                        samples: int = 16) -> dict:
+    """Build the AR-preview scene of ``poses`` headless and save it as ``blend`` (and optionally render).
+
+    Runs Blender in this process through the ``bpy`` module: the extension is staged in a temporary
+    folder, enabled from a temporary local repository, used to import the poses, and disabled again.
+    Blender's user folders point at temporary directories unless ``BLENDER_USER_RESOURCES`` is set
+    before the first ``import bpy``, so nothing outside the given outputs is written.
+    Returns the import summary plus the written paths.
+    """
+    import tempfile
+
+    poses, blend = Path(poses).resolve(), Path(blend).resolve()
+    if not poses.is_file():
+        raise FileNotFoundError(f"poses file not found: {poses}")
+    if blend.suffix != ".blend":
+        raise CommandError(f"--blend must end in .blend, got {blend.name}")
+    with tempfile.TemporaryDirectory(prefix="lapose-addon-") as tmp:
+        if "bpy" not in sys.modules:
+            os.environ.setdefault("BLENDER_USER_RESOURCES", os.path.join(tmp, "blender"))
+            os.environ.setdefault("XDG_CACHE_HOME", os.path.join(tmp, "cache"))
+        import addon_utils  # noqa: PLC0415 - bpy on demand
+        import bpy  # noqa: PLC0415
+
+        staging, _ = stage_extension(Path(tmp) / "repo")
+        repo_module = "lapose_cli_tmp"
+        module = f"bl_ext.{repo_module}.{EXTENSION_DIR}"
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        repo = bpy.context.preferences.extensions.repos.new(name=repo_module, module=repo_module,
+                                                           custom_directory=str(staging.parent), source="USER")
+        try:
+            addon_utils.enable(module, default_set=True, handle_error=None)
+            ext = importlib.import_module(module)
+            summary = ext.blender_io.import_poses(bpy.context.scene, str(poses), proxy_shape)
+            ext.review.rebuild_items(bpy.context.scene)
+            written = {}
+            if preview_dir is not None:
+                written["preview"] = ext.preview.render_preview(bpy.context.scene, str(preview_dir), "IMAGES",
+                                                                samples=samples)
+            if video is not None:
+                written["video"] = ext.preview.render_preview(bpy.context.scene, str(video), "VIDEO",
+                                                              samples=samples)
+            blend.parent.mkdir(parents=True, exist_ok=True)
+            bpy.ops.wm.save_as_mainfile(filepath=str(blend), relative_remap=True, compress=True)
+            written["blend"] = str(blend)
+        finally:
+            addon_utils.disable(module, default_set=True)
+            bpy.context.preferences.extensions.repos.remove(repo)
+            bpy.ops.wm.read_factory_settings(use_empty=True)
+    return {**summary, **written}
+
+
+def _cmd_scene(args) -> int:
+    result = write_preview_scene(args.poses, args.blend, args.proxy, args.preview, args.video, args.samples)
+    print(f"scene: {result['blend']} ({result['frames']} frames, {result['tracks']} tracks)")
+    for key in ("preview", "video"):
+        if key in result:
+            print(f"{key}: {len(result[key])} file(s), first {result[key][0]}")
+    return 0
+
+
 def _cmd_build(args) -> int:
     result = build_extension(args.out, validate=not args.no_validate)
     print(f"staging: {result.staging}")
@@ -193,3 +256,11 @@ def register(subparsers) -> None:
     build.add_argument("--out", required=True, help="output folder (gets lapose_studio/ and the .zip)")
     build.add_argument("--no-validate", action="store_true", help="skip `extension validate` of the zip")
     build.set_defaults(func=_cmd_build)
+    scene = sub.add_parser("scene", help="save the AR-preview .blend of a poses.jsonl (headless), optionally render it")
+    scene.add_argument("poses", help="poses.jsonl written by `lapose run` (or exported by the add-on)")
+    scene.add_argument("--blend", required=True, help="output .blend file")
+    scene.add_argument("--proxy", choices=("BOX", "MESH"), default="BOX", help="proxy shape (default: BOX)")
+    scene.add_argument("--preview", help="also render the AR preview as PNGs into this folder")
+    scene.add_argument("--video", help="also render the AR preview as an MP4 to this file")
+    scene.add_argument("--samples", type=int, default=16, help="Cycles samples of the preview (default 16)")
+    scene.set_defaults(func=_cmd_scene)

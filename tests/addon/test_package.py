@@ -115,3 +115,23 @@ sys.exit(1 if bad else 0)
                           env={**os.environ, "PYTHONPATH": str(repo_root())})
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "HEAVY []" in proc.stdout
+
+
+def test_cli_scene_writes_blend_and_preview(tmp_path, capsys):
+    from addon_testdata import write_sequence
+    path = write_sequence(tmp_path / "seq", n_frames=2)
+    blend = tmp_path / "out" / "preview.blend"
+    assert lapose_main(["addon", "scene", path, "--blend", str(blend), "--preview", str(tmp_path / "out" / "png"),
+                        "--samples", "1"]) == 0
+    assert "2 frames, 3 tracks" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "out" / "png").iterdir()) == ["preview_0000.png", "preview_0001.png"]
+    # The add-on is gone again; the saved scene opens with its camera, footage and keyed proxies.
+    assert not _registered("import_scene.lapose_poses")
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    roles = sorted(o.get("lapose_role") for o in bpy.data.objects)
+    assert roles == ["camera", "light", "proxy", "proxy", "proxy"]
+    cam = bpy.context.scene.camera
+    assert cam.data.background_images[0].image.filepath.startswith("//")    # relative to the .blend
+    assert os.path.normpath(bpy.path.abspath(cam.data.background_images[0].image.filepath)) == \
+        str(tmp_path / "seq" / "frames" / "000000.png")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
