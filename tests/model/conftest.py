@@ -56,3 +56,13 @@ def dinov2_file():
 def _seed():
     torch.manual_seed(0)
     np.random.seed(0)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Run model tests on one intra-op thread: on a shared 2-core machine, OpenMP spinning made
+    the tiny-model training test 40× slower with 2 threads under load (115 s vs 2.7 s)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
