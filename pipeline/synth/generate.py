@@ -257,25 +257,50 @@ def generate(config: GenerateConfig, on_progress: Callable[[dict], None] | None 
     bar = _progress(len(todo), config.progress, f"{config.split} images")
     try:
         if todo:
-            context = mp.get_context("spawn")
-            with cf.ProcessPoolExecutor(workers, mp_context=context, initializer=_quiet_worker_init) as pool:
-                futures = [pool.submit(_worker_render, worker_config, chunk) for chunk in _chunks(todo, batch)]
-                try:
-                    for future in cf.as_completed(futures):
-                        for record in future.result():
-                            rendered += 1
-                            bar(record)
-                            if on_progress:
-                                on_progress(record)
-                except BaseException:
-                    for future in futures:
-                        future.cancel()
-                    raise
+            rendered = run_workers(_worker_render, worker_config, list(_chunks(todo, batch)), workers,
+                                   config.out, config.split, bar, on_progress)
     finally:
         bar(None)
         _remove_empty(os.path.join(config.out, STAGING_DIR))
         manifest = finalise(config, seconds=time.perf_counter() - start, rendered=rendered)
     return manifest
+
+
+def run_workers(function, config, chunks: list[list[int]], workers: int, out: str, record_name: str,
+                bar: Callable[[dict | None], None], on_progress: Callable[[dict], None] | None = None) -> int:
+    """Run ``function(config, chunk)`` for every chunk in ``workers`` spawned processes.
+
+    Progress is read from the completion record (so it advances per image, not per chunk);
+    a worker's exception is re-raised here.  Returns the number of newly finished images.
+    """
+    seen = set(read_records(out, record_name))
+    new = 0
+
+    def poll() -> None:
+        nonlocal new
+        records = read_records(out, record_name)
+        for index in sorted(set(records) - seen):
+            seen.add(index)
+            new += 1
+            bar(records[index])
+            if on_progress:
+                on_progress(records[index])
+
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_quiet_worker_init) as pool:
+        pending = {pool.submit(function, config, chunk) for chunk in chunks}
+        try:
+            while pending:
+                done, pending = cf.wait(pending, timeout=1.0, return_when=cf.FIRST_EXCEPTION)
+                for future in done:
+                    future.result()
+                poll()
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
+        finally:
+            poll()
+    return new
 
 
 def _progress(total: int, enabled: bool, label: str) -> Callable[[dict | None], None]:

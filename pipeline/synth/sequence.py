@@ -12,10 +12,8 @@ Output folder (docs/data_generator.md)::
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from dataclasses import dataclass, field
@@ -25,8 +23,8 @@ import numpy as np
 from lapose.categories import category
 from lapose.formats import nocs_dataset as nd
 
-from .generate import (PROGRESS_DIR, STAGING_DIR, ShapeLibrary, _append_record, _progress, _quiet_worker_init,
-                       _remove_empty, check_blender, check_output_folder, read_records)
+from .generate import (PROGRESS_DIR, STAGING_DIR, ShapeLibrary, _append_record, _progress, _remove_empty,
+                       check_blender, check_output_folder, read_records, run_workers)
 from .render import RenderConfig
 from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, look_target, sample_scene
 
@@ -183,12 +181,8 @@ def render_sequence(config: SequenceConfig) -> dict:
         if todo:
             # Contiguous chunks: each worker builds the scene once and moves the camera.
             chunks = [list(c) for c in np.array_split(np.asarray(todo), workers) if len(c)]
-            with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                        initializer=_quiet_worker_init) as pool:
-                futures = [pool.submit(_worker_render, worker_config, [int(f) for f in chunk]) for chunk in chunks]
-                for future in cf.as_completed(futures):
-                    for record in future.result():
-                        bar(record)
+            run_workers(_worker_render, worker_config, [[int(f) for f in c] for c in chunks], workers,
+                        config.out, RECORD_NAME, bar)
     finally:
         bar(None)
         _remove_empty(os.path.join(config.out, STAGING_DIR))
