@@ -181,8 +181,12 @@ def build_compositor(scene: bpy.types.Scene, image: bpy.types.Image | None, spec
     plate.location = (-300, 300)
     _configure_image_user(plate, spec)
     over = tree.nodes.new("CompositorNodeAlphaOver")
-    tree.links.new(plate.outputs["Image"], over.inputs[0])
-    tree.links.new(layers.outputs["Image"], over.inputs[1])
+    if "Background" in over.inputs:   # Blender ≥ 5.0: Background, Foreground, Factor, ...
+        back, front = over.inputs["Background"], over.inputs["Foreground"]
+    else:                              # Blender 4.x: Fac, Image (background), Image (foreground)
+        back, front = over.inputs[1], over.inputs[2]
+    tree.links.new(plate.outputs["Image"], back)
+    tree.links.new(layers.outputs["Image"], front)
     tree.links.new(over.outputs["Image"], out_socket)
 
 

@@ -9,6 +9,7 @@ import numpy as np
 
 from lapose.cli.addon import EXTENSION_DIR
 from lapose.formats import poses as P
+from lapose.formats.png import encode_png
 from lapose.geometry import Intrinsics, rot_x, rot_y, rot_z
 
 REPO_MODULE = "lapose_test"
@@ -62,12 +63,11 @@ def write_sequence(folder, n_frames: int = 5, K: Intrinsics = SMALL_K, footage: 
     frames = []
     for f in range(n_frames):
         if footage:
-            import cv2
-
             img = np.zeros((K.height, K.width, 3), np.uint8)
             img[:] = (40 + 30 * f, 90, 160 - 20 * f)
             img[:, : K.width // 3] = (200, 200 - 30 * f, 50)
-            cv2.imwrite(str(folder / "frames" / f"{f:06d}.png"), img)
+            # numpy PNG writer (no OpenCV): the same helper runs under other bpy versions' Pythons.
+            (folder / "frames" / f"{f:06d}.png").write_bytes(encode_png(img[..., ::-1].copy()))
         frames.append(P.FramePoses(f, f"frames/{f:06d}.png", K.K, K.width, K.height, make_instances(f)))
     return str(P.write_poses(folder / "poses.jsonl", frames))
 
