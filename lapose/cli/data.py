@@ -75,6 +75,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     seq.add_argument("--path", choices=("orbit", "handheld"), default="handheld", help="camera path style")
     seq.add_argument("--objects", type=int, default=4, help="category objects in the scene")
     seq.add_argument("--sweep", type=float, default=70.0, help="azimuth swept by the camera, degrees")
+    seq.add_argument("--categories", default=None,
+                     help="comma-separated categories to draw from (default: all six; different ones first)")
     seq.add_argument("--split", choices=("train", "test"), default="test", help="shape pool to draw from")
     _add_render_options(seq)
     seq.set_defaults(func=run_sequence)
@@ -147,7 +149,10 @@ def run_sequence(args) -> int:
     from pipeline.synth.sequence import SequenceConfig, render_sequence
 
     # Views from a little higher and closer than single images: the whole path must frame every object.
-    scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), min_objects=args.objects,
+    from lapose.categories import CATEGORIES, category
+
+    cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
+    scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=args.objects,
                         max_objects=args.objects, max_distractors=0, elevation_deg=(28.0, 55.0),
                         distance_factor=(1.0, 1.08))
     config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,

@@ -20,6 +20,7 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import re
 import sys
 import tempfile
 import time
@@ -173,7 +174,13 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
 
 
 def _quiet_worker_init() -> None:
-    """Keep Blender's per-render chatter off the terminal of the parent (it writes to fd 1)."""
+    """Prepare a spawned worker before it imports bpy.
+
+    * A parent that imported bpy itself passes on Blender's ``scripts/modules`` path, where a
+      ``bpy`` package that needs Blender's built-in ``_bpy`` would shadow the bpy wheel: drop it.
+    * Keep Blender's per-render chatter off the parent's terminal (Blender writes to fd 1).
+    """
+    sys.path[:] = [p for p in sys.path if not re.search(r"[\\/]bpy[\\/]\d+\.\d+[\\/]scripts", p)]
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
 

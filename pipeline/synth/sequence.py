@@ -160,6 +160,7 @@ def render_sequence(config: SequenceConfig) -> dict:
     spec, path = build_scene(config)  # fails early (before any worker starts) if no path exists
     settings = {"seed": config.seed, "frames": config.frames, "path": config.path, "sweep_deg": config.sweep_deg,
                 "objects": config.objects, "split": config.split, "intrinsics": config.scene.intrinsics.to_dict(),
+                "categories": list(config.scene.categories),
                 "render": {k: v for k, v in dataclasses.asdict(config.render).items() if k != "threads"}}
     settings_path = os.path.join(config.out, PROGRESS_DIR, f"{RECORD_NAME}.config.json")
     if os.path.exists(settings_path):
