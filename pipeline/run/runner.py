@@ -27,7 +27,7 @@ import numpy as np
 
 from lapose import __version__
 from lapose.categories import CATEGORIES, category, is_symmetric
-from lapose.formats.poses import FramePoses, ModelInfo, PoseInstance, write_poses
+from lapose.formats.poses import FramePoses, ModelInfo, PoseFormatError, PoseInstance, check_record, write_poses
 
 from . import exports, overlays
 from .camera import CameraModel, check_size, resolve_camera
@@ -550,8 +550,14 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
     each written instance (instances are written sorted by track id).
     """
     cfg = prep.config
-    done = [r for r in prep.frames if manifest.is_done(r.index)]
-    cached = {r.index: _load_frame_cache(_cache_path(out, r.index), r.index) for r in done}
+    cached = {}
+    for r in prep.frames:
+        if manifest.is_done(r.index):
+            try:
+                cached[r.index] = _load_frame_cache(_cache_path(out, r.index), r.index)
+            except (OSError, ValueError, KeyError) as exc:  # cache deleted or damaged by hand
+                manifest.mark_failed(r.index, f"cached result unreadable ({exc}); --resume redoes it")
+    done = [r for r in prep.frames if r.index in cached]
     step = 4  # masks at 1/4 resolution are plenty for frame-to-frame overlap
     inputs = []
     for r in done:
@@ -579,8 +585,13 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
             R, t_norm = smooth_track(np.array([f for f, _ in obs]), R, t_norm, cfg.smooth_sigma,
                                      is_symmetric(cat_name))
         for k, (f, i) in enumerate(obs):
-            info = {"d_frame": float(cached[f].d[i]), "scale_source": scale.source,
-                    "scale_spread": round(scale.spread, 6), "track_frames": scale.frames}
+            if not (np.all(np.isfinite(R[k])) and np.all(np.isfinite(t_norm[k]))):
+                LOG.warning("frame %d: dropping a %s whose predicted pose is not finite", f, cat_name)
+                continue
+            d_frame = float(cached[f].d[i])
+            info = {"d_frame": d_frame if np.isfinite(d_frame) else None, "scale_source": scale.source,
+                    "scale_spread": None if not np.isfinite(scale.spread) else round(scale.spread, 6),
+                    "track_frames": scale.frames}
             poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info)
 
     frames_out: list[FramePoses] = []
@@ -601,7 +612,8 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
             continue
         c = cached[ref.index]
         instances = []
-        order = sorted(range(len(tracks_ids[ref.index])), key=lambda i: tracks_ids[ref.index][i])
+        order = sorted((i for i in range(len(tracks_ids[ref.index])) if (ref.index, i) in poses_by_obs),
+                       key=lambda i: tracks_ids[ref.index][i])
         for i in order:
             tid = tracks_ids[ref.index][i]
             R, t_norm, s_norm, d, info = poses_by_obs[(ref.index, i)]
@@ -610,9 +622,18 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
                 track_id=tid, category=category(int(c.class_ids[i])).name, R=R, t_norm=t_norm, s_norm=s_norm,
                 d=d, score=float(np.clip(c.scores[i], 0.0, 1.0)), bbox=c.bboxes[i].astype(np.float64),
                 uncertainty=unc or None, source="model", model=model_info, extra=info))
+        record = FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], instances, ref.video_frame,
+                            extra={"status": "done"})
+        try:
+            check_record(record.to_json(), where=f"frame {ref.index}")
+        except PoseFormatError as exc:  # e.g. a degenerate prediction: keep the run, report the frame
+            manifest.mark_failed(ref.index, f"invalid pose output: {exc}")
+            LOG.warning("frame %s failed: %s", ref.label, exc)
+            frames_out.append(FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], [], ref.video_frame,
+                                         extra={"status": "failed", "error": str(exc)[:500]}))
+            continue
         orders[ref.index] = order
-        frames_out.append(FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], instances, ref.video_frame,
-                                     extra={"status": "done"}))
+        frames_out.append(record)
         if prep.detections is not None:
             extras[ref.index] = prep.detections.extras_for(ref)
     return frames_out, len(tracks), extras, orders

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lapose.categories import CATEGORIES, category
+from lapose.categories import CATEGORIES, category, mean_diagonal, mean_size_normalised
 
 AXES = ("x", "y", "z")
 
@@ -97,8 +97,9 @@ def parse_track_sizes(items: list[str] | None) -> dict[int, KnownSize]:
 @dataclass(frozen=True)
 class TrackScale:
     """The metric scale of one track: ``d`` (metres), box shape ``s_norm``, where d came from
-    (``source``: 'scale_net', 'object_size' or 'track_size') and the relative spread of the
-    per-frame d (median absolute deviation / median; 0 for one frame)."""
+    (``source``: 'scale_net', 'object_size', 'track_size', or 'category_mean' when the scale
+    net gave no usable d) and the relative spread of the per-frame d (median absolute
+    deviation / median; 0 for one frame)."""
 
     track_id: int
     d: float
@@ -119,9 +120,15 @@ def track_scale(track_id: int, category_name: str, d_frames: np.ndarray, s_norm_
     s_norm_frames = np.asarray(s_norm_frames, dtype=np.float64).reshape(-1, 3)
     if len(d_frames) == 0:
         raise ValueError(f"track {track_id} has no frames")
-    s_norm = np.median(s_norm_frames, axis=0)
-    median_d = float(np.median(d_frames))
-    spread = float(np.median(np.abs(d_frames - median_d)) / median_d) if median_d > 0 else 0.0
+    # An untrained or confused scale net can output d <= 0 or NaN: such frames do not vote.
+    good_s = np.all(np.isfinite(s_norm_frames) & (s_norm_frames > 0), axis=1)
+    s_norm = np.median(s_norm_frames[good_s], axis=0) if good_s.any() else mean_size_normalised(category_name)
+    good_d = d_frames[np.isfinite(d_frames) & (d_frames > 0)]
+    if len(good_d) == 0:
+        fallback = KnownSize(mean_diagonal(category_name))
+        return TrackScale(track_id, fallback.scale_for(s_norm), s_norm, "category_mean", float("nan"), len(d_frames))
+    median_d = float(np.median(good_d))
+    spread = float(np.median(np.abs(good_d - median_d)) / median_d)
     if track_sizes and track_id in track_sizes:
         return TrackScale(track_id, track_sizes[track_id].scale_for(s_norm), s_norm, "track_size", spread, len(d_frames))
     if object_sizes and category_name in object_sizes:

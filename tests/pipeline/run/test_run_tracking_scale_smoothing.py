@@ -105,3 +105,13 @@ def test_fast_motion_without_overlap_continues_by_centre_distance():
     assert ids[2] == [3]               # far away: a new object
     strict = track_sequence(frames, config=TrackerConfig(max_centre_shift=0.0))
     assert strict[1][0] == 3
+
+
+def test_unusable_scale_net_outputs_fall_back_to_category_mean():
+    from lapose.categories import mean_diagonal
+
+    s = np.tile([0.6, 0.7, 0.4], (3, 1))
+    scale = track_scale(1, "mug", np.array([-0.04, np.nan, 0.0]), s)
+    assert scale.source == "category_mean" and scale.d * np.linalg.norm(scale.s_norm) == pytest.approx(mean_diagonal("mug"))
+    mixed = track_scale(1, "mug", np.array([-0.04, 0.2, 0.22]), np.array([[0.6, 0.7, 0.4], [-1, 1, 1], [0.6, 0.7, 0.4]]))
+    assert mixed.d == pytest.approx(0.21) and np.all(mixed.s_norm > 0)

@@ -1,0 +1,10 @@
+"""Fixtures for the detector tests."""
+import pytest
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> str:
+    """A randomly initialised ``tiny`` LaPose checkpoint with a scale net (untrained)."""
+    from lapose.model.inference import write_random_checkpoint
+
+    return write_random_checkpoint(str(tmp_path_factory.mktemp("ckpt") / "tiny.pt"), "tiny", with_scale_net=True)
