@@ -79,16 +79,17 @@ class VarianceHead(nn.Module):
         self.log_var_min = float(log_var_min)
         self.log_var_max = float(log_var_max)
 
-    def context(self, feat: torch.Tensor) -> torch.Tensor:
-        """Upsampled context features (computed once and shared by both calls)."""
-        return self.upsample_head(feat)
-
-    def forward(self, mu: torch.Tensor, coord2d: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        x = torch.relu(self.norm1(self.conv1(torch.cat([mu, coord2d], dim=1))))
-        x = torch.cat([x, context], dim=1)
-        x = torch.relu(self.norm2(self.conv2(x)))
-        x = torch.relu(self.norm3(self.conv3(x)))
-        return self.conv4(x).clamp(self.log_var_min, self.log_var_max)
+    def forward(self, mus: list[torch.Tensor], coord2d: torch.Tensor, feat: torch.Tensor) -> list[torch.Tensor]:
+        """One log-variance map B×1×r×r per μ in ``mus``; the upsampled context is shared."""
+        context = self.upsample_head(feat)
+        out = []
+        for mu in mus:
+            x = torch.relu(self.norm1(self.conv1(torch.cat([mu, coord2d], dim=1))))
+            x = torch.cat([x, context], dim=1)
+            x = torch.relu(self.norm2(self.conv2(x)))
+            x = torch.relu(self.norm3(self.conv3(x)))
+            out.append(self.conv4(x).clamp(self.log_var_min, self.log_var_max))
+        return out
 
 
 class ConvPnP(nn.Module):

@@ -158,9 +158,10 @@ class LaPoseNet(nn.Module):
         streams = [s for s in ("conv", "dino") if f"mu_{s}" in out]
 
         if c.has_variance:
-            context = self.variance_head.context(feats["conv"] if "conv" in feats else feats["dino"])
-            for s in streams:
-                out[f"log_var_{s}"] = self.variance_head(out[f"mu_{s}"], coord2d, context)
+            log_vars = self.variance_head([out[f"mu_{s}"] for s in streams], coord2d,
+                                          feats["conv"] if "conv" in feats else feats["dino"])
+            for s, log_var in zip(streams, log_vars):
+                out[f"log_var_{s}"] = log_var
 
         if c.size_head_features == "conv" and "conv" in feats:
             size_feats = [feats["conv"]]
