@@ -120,9 +120,10 @@ def _configure_image_user(user, spec: dict) -> None:
     """Map scene frame F to file/movie frame ``F - first_frame + first_number``."""
     if spec["kind"] == "FILE":
         return
-    # Blender: file number = (F - frame_start + 1) + frame_offset, clamped to [1, duration] before the offset.
+    # Blender: number = (F - frame_start + 1) + frame_offset, clamped to [1, duration] before the offset.
+    # A sequence uses that number as the file number; a movie counts its frames from 1.
     user.frame_start = spec["first_frame"]
-    user.frame_offset = spec["first_number"] - 1
+    user.frame_offset = spec["first_number"] - (1 if spec["kind"] == "SEQUENCE" else 0)
     user.frame_duration = spec["count"]
     user.use_auto_refresh = True
 
@@ -434,7 +435,6 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     T_world_cv = camera_T_world_cv(cam_obj)
 
     scene.frame_start, scene.frame_end = frames[0].frame, frames[-1].frame
-    scene.render.fps = scene.render.fps or 30
 
     spec = footage_spec(frames, filepath) if with_footage else None
     image = load_footage(spec) if spec else None

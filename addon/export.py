@@ -53,7 +53,7 @@ def corrected_instances(scene, frame: int) -> list[poses_format.PoseInstance]:
                 extra=orig.extra)
         else:
             inst = orig
-            inst.verified, inst.corrected = verified, flagged or orig.corrected
+            inst.verified, inst.corrected = verified, flagged   # the review items start from the file's flags
             if verified or inst.corrected:
                 inst.source = "human" if orig.source != "gt" else "gt"
         out.append(inst)
