@@ -168,6 +168,7 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
         record["prefix"] = image_prefix(config.split, index)
         record["index"] = index
         record["seconds"]["total"] = round(time.perf_counter() - start, 4)
+        record["finished_at"] = round(time.time(), 3)
         _append_record(config.out, config.split, record)
         records.append(record)
     return records

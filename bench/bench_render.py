@@ -1,0 +1,141 @@
+"""Benchmark of the synthetic data generator (`lapose data generate`), CPU only.
+
+Throughput: renders ``--images`` images at 640×480 (REAL275 intrinsics) into a fresh folder with
+the shipped defaults (colour: Cycles ``--samples`` spp + OpenImageDenoise; data: NOCS coord,
+mask, depth, meta, label) and reports
+
+* ``wall_img_per_s``: images / wall time of the whole command (worker start-up included);
+* ``steady_img_per_s``: images finished after the first one, per second between the first
+  and the last finish (what a long run converges to);
+* the median per-image stage times from the completion record.
+
+It also writes a 4×4 contact sheet of the colour images.  ``--quality`` adds a small
+speed/quality table: the same scenes rendered in this process with several sample counts,
+PSNR against a high-sample reference (``--reference-samples``, denoised).
+
+    .venv/bin/python bench/bench_render.py --images 32 --workers 2 --out out/bench_render
+    .venv/bin/python bench/bench_render.py --images 16 --quality --out out/bench_render
+
+The machine load (1-minute load average) before and after is printed: on a shared machine
+the figures are lower bounds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from lapose.formats import nocs_dataset as nd  # noqa: E402
+from pipeline.synth.generate import GenerateConfig, generate, image_prefix, image_rng, read_records  # noqa: E402
+from pipeline.synth.render import RenderConfig  # noqa: E402
+from pipeline.synth.scene import SceneConfig  # noqa: E402
+
+
+def contact_sheet(paths: list[str], out_path: str, columns: int = 4, tile=(320, 240)) -> None:
+    import cv2
+
+    tiles = []
+    for path in paths[: columns * columns]:
+        image = cv2.imread(path)
+        tiles.append(cv2.resize(image, tile, interpolation=cv2.INTER_AREA))
+    while len(tiles) % columns:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.concatenate(tiles[i:i + columns], axis=1) for i in range(0, len(tiles), columns)]
+    cv2.imwrite(out_path, np.concatenate(rows, axis=0))
+
+
+def throughput(args) -> dict:
+    out = os.path.join(args.out, "dataset")
+    if os.path.exists(out):
+        shutil.rmtree(out)
+    render = RenderConfig(samples=args.samples, denoise=not args.no_denoise, denoiser_quality=args.denoiser_quality)
+    config = GenerateConfig(out=out, images=args.images, seed=args.seed, workers=args.workers,
+                            threads_per_worker=args.threads, render=render, scene=SceneConfig(), progress=True)
+    load_before = os.getloadavg()[0]
+    start = time.perf_counter()
+    generate(config)
+    wall = time.perf_counter() - start
+    load_after = os.getloadavg()[0]
+    records = read_records(out, "train")
+    finished = sorted(r["finished_at"] for r in records.values())
+    steady = (len(finished) - 1) / (finished[-1] - finished[0]) if len(finished) > 1 else float("nan")
+    stages = {key: statistics.median(r["seconds"][key] for r in records.values())
+              for key in next(iter(records.values()))["seconds"]}
+    sheet = os.path.join(args.out, "contact_sheet.png")
+    contact_sheet([nd.image_files(os.path.join(out, image_prefix("train", i)))["color"]
+                   for i in range(min(16, args.images))], sheet)
+    return {"images": args.images, "workers": args.workers, "threads_per_worker": args.threads or
+            max(1, (os.cpu_count() or 1) // args.workers), "samples": args.samples, "denoise": not args.no_denoise,
+            "denoiser_quality": args.denoiser_quality, "wall_s": round(wall, 2),
+            "wall_img_per_s": round(args.images / wall, 3), "steady_img_per_s": round(steady, 3),
+            "median_stage_s": {k: round(v, 3) for k, v in stages.items()}, "cpu_count": os.cpu_count(),
+            "loadavg_1min_before": load_before, "loadavg_1min_after": load_after, "contact_sheet": sheet}
+
+
+def quality(args) -> list[dict]:
+    """PSNR of cheap settings against a high-sample reference on the same scenes (this process)."""
+    from pipeline.synth.generate import ShapeLibrary
+    from pipeline.synth.render import Renderer
+    from pipeline.synth.scene import sample_scene
+
+    import cv2
+
+    settings = [(1, True), (2, True), (4, True), (4, False), (16, False)]
+    staging = os.path.join(args.out, "quality")
+    os.makedirs(staging, exist_ok=True)
+    library = ShapeLibrary("train", 200)
+    rows = {s: {"psnr": [], "seconds": []} for s in settings}
+    for scene_index in range(args.quality_scenes):
+        spec = sample_scene(image_rng(args.seed + 1000, "train", scene_index), SceneConfig(), library)
+        ref_renderer = Renderer(RenderConfig(samples=args.reference_samples, denoise=True, denoiser_quality="HIGH",
+                                             threads=0), staging)
+        ref_renderer.build(spec)
+        ref_path = os.path.join(staging, f"ref_{scene_index}.png")
+        ref_renderer.render_rgb(ref_path)
+        reference = cv2.imread(ref_path).astype(np.float64)
+        for samples, denoise in settings:
+            renderer = Renderer(RenderConfig(samples=samples, denoise=denoise, threads=0), staging)
+            renderer.build(spec)
+            path = os.path.join(staging, f"s{samples}_{'dn' if denoise else 'raw'}_{scene_index}.png")
+            seconds = renderer.render_rgb(path)
+            mse = np.mean((cv2.imread(path).astype(np.float64) - reference) ** 2)
+            rows[(samples, denoise)]["psnr"].append(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+            rows[(samples, denoise)]["seconds"].append(seconds)
+    return [{"samples": s, "denoise": d, "psnr_db_mean": round(float(np.mean(v["psnr"])), 2),
+             "rgb_render_s_median": round(float(np.median(v["seconds"])), 3)} for (s, d), v in rows.items()]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--images", type=int, default=32)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=0, help="Cycles threads per worker (0: cores / workers)")
+    parser.add_argument("--samples", type=int, default=2)
+    parser.add_argument("--no-denoise", action="store_true")
+    parser.add_argument("--denoiser-quality", default="BALANCED", choices=("HIGH", "BALANCED", "FAST"))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="out/bench_render")
+    parser.add_argument("--quality", action="store_true", help="also measure PSNR against a reference render")
+    parser.add_argument("--quality-scenes", type=int, default=3)
+    parser.add_argument("--reference-samples", type=int, default=64)
+    args = parser.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    result = {"throughput": throughput(args)}
+    if args.quality:
+        result["quality"] = quality(args)
+    print(json.dumps(result, indent=2))
+    with open(os.path.join(args.out, "bench_render.json"), "w", encoding="utf-8") as handle:
+        json.dump(result, handle, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
