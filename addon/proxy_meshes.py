@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._lapose.geometry import BOX_EDGES, box_corners, normalise_points  # noqa: F401  (BOX_EDGES re-export)
+from ._lapose.geometry import box_corners, normalise_points
 
 _BOX_FACES = np.array([  # corners ordered as lapose.geometry.box_corners: bits (x, y, z), + first
     [0, 1, 3], [0, 3, 2],   # x = +½

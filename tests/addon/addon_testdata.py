@@ -10,7 +10,7 @@ import numpy as np
 from lapose.cli.addon import EXTENSION_DIR
 from lapose.formats import poses as P
 from lapose.formats.png import encode_png
-from lapose.geometry import Intrinsics, rot_x, rot_y, rot_z
+from lapose.geometry import Intrinsics, depth_to_points, nocs_to_camera, rot_x, rot_y, rot_z
 
 REPO_MODULE = "lapose_test"
 ADDON_MODULE = f"bl_ext.{REPO_MODULE}.{EXTENSION_DIR}"
@@ -74,3 +74,15 @@ def write_sequence(folder, n_frames: int = 5, K: Intrinsics = SMALL_K, footage: 
 
 def jsonl(path) -> list[dict]:
     return [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
+
+
+def consistency(sample, K: np.ndarray) -> dict:
+    """Per instance: pixel count and p95 distance (m) between NOCS lifted by the label pose and depth."""
+    label = sample.label
+    points = depth_to_points(sample.depth, K)
+    out = {}
+    for k, inst_id in enumerate(label["instance_ids"]):
+        m = sample.instance_mask(inst_id) & (sample.depth > 0)
+        X = nocs_to_camera(sample.coord[m], label["rotations"][k], label["translations"][k], label["scales"][k])
+        out[int(inst_id)] = (int(m.sum()), float(np.percentile(np.linalg.norm(X - points[m], axis=1), 95)))
+    return out

@@ -11,10 +11,9 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from addon_testdata import enable_from, submodule  # noqa: E402
+from addon_testdata import consistency, enable_from, submodule  # noqa: E402
 from lapose.formats import nocs_dataset as layout  # noqa: E402
 from lapose.formats import poses as P  # noqa: E402
-from lapose.geometry import Intrinsics, depth_to_points, nocs_to_camera  # noqa: E402
 
 pytestmark = pytest.mark.blender
 
@@ -63,18 +62,6 @@ def sequence(tmp_path_factory):
     proc = subprocess.run([sys.executable, str(script), str(out), str(FRAMES)], capture_output=True, text=True,
                           timeout=300, cwd=str(repo_root()), env={**os.environ, "PYTHONPATH": str(repo_root())})
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
-    return out
-
-
-def consistency(sample: layout.NocsImage, K: np.ndarray) -> dict:
-    """Per instance: pixel count and p95 distance (m) between NOCS lifted by the label pose and depth."""
-    label = sample.label
-    points = depth_to_points(sample.depth, K)
-    out = {}
-    for k, inst_id in enumerate(label["instance_ids"]):
-        m = sample.instance_mask(inst_id) & (sample.depth > 0)
-        X = nocs_to_camera(sample.coord[m], label["rotations"][k], label["translations"][k], label["scales"][k])
-        out[int(inst_id)] = (int(m.sum()), float(np.percentile(np.linalg.norm(X - points[m], axis=1), 95)))
     return out
 
 

@@ -4,7 +4,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from addon_testdata import SMALL_K, jsonl, make_instances, submodule, write_sequence  # noqa: E402
+from addon_testdata import jsonl, make_instances, submodule, write_sequence  # noqa: E402
 from lapose.formats import poses as P  # noqa: E402
 from lapose.geometry import Intrinsics, K_from_blender_camera, BlenderCameraParams, project  # noqa: E402
 

@@ -4,33 +4,19 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from addon_testdata import submodule, write_sequence  # noqa: E402
+from addon_testdata import consistency, write_sequence  # noqa: E402
 from lapose.categories import category  # noqa: E402
 from lapose.formats import nocs_dataset as layout  # noqa: E402
 from lapose.formats import poses as P  # noqa: E402
-from lapose.geometry import depth_to_points, mask_to_bbox, nocs_to_camera  # noqa: E402
+from lapose.geometry import mask_to_bbox  # noqa: E402
 
 pytestmark = [pytest.mark.blender]
-
-
-def consistency(sample: layout.NocsImage, K: np.ndarray) -> dict:
-    """Per-instance NOCS↔depth↔pose residuals (metres) of a NOCS-layout sample."""
-    label = sample.label
-    points = depth_to_points(sample.depth, K)
-    out = {}
-    for k, inst_id in enumerate(label["instance_ids"]):
-        m = sample.instance_mask(inst_id) & (sample.depth > 0)
-        X = nocs_to_camera(sample.coord[m], label["rotations"][k], label["translations"][k], label["scales"][k])
-        out[inst_id] = {"pixels": int(m.sum()), "p95": float(np.percentile(np.linalg.norm(X - points[m], axis=1), 95)),
-                        "median": float(np.median(np.linalg.norm(X - points[m], axis=1)))}
-    return out
 
 
 def test_training_export_is_consistent(lp, tmp_path):
     path = write_sequence(tmp_path / "seq", n_frames=3)
     bpy.ops.import_scene.lapose_poses(filepath=path)
     scene = bpy.context.scene
-    review = submodule("review")
     # Review frames 0 and 2 completely, frame 1 only partly (so it is not exported).
     for item in scene.lapose.items:
         if item.frame != 1 or item.track_id == 0:
@@ -60,10 +46,10 @@ def test_training_export_is_consistent(lp, tmp_path):
             np.testing.assert_array_equal(label["bboxes"][k], mask_to_bbox(sample.instance_mask(inst_id)))
         residuals = consistency(sample, intr.K)
         print(frame, residuals)
-        for inst_id, r in residuals.items():
-            assert r["pixels"] > 20
+        for inst_id, (pixels, p95) in residuals.items():
+            assert pixels > 20
             # 8-bit NOCS quantisation (1/255 of the diagonal d ≈ 1 mm here) + 1 mm depth rounding.
-            assert r["p95"] < 0.004, (frame, inst_id, r)
+            assert p95 < 0.004, (frame, inst_id, pixels, p95)
     # A second export appends to the list rather than losing it.
     for item in scene.lapose.items:
         item.verified = True
@@ -79,7 +65,6 @@ def test_training_export_is_consistent(lp, tmp_path):
     mug = [m for m in models if m.startswith("mug") or m.endswith("mug")]
     assert mug and all(np.all(layout.read_mug_meta(layout.mug_meta_path(root))[m][0] == 0) for m in mug)
     # Another sequence with other intrinsics cannot go into the same root.
-    from addon_testdata import SMALL_K
     from lapose.geometry import Intrinsics
     other = write_sequence(tmp_path / "seq2", n_frames=1, K=Intrinsics(90.0, 90.0, 40.0, 30.0, 96, 72))
     bpy.ops.import_scene.lapose_poses(filepath=other)
