@@ -126,3 +126,18 @@ def test_bad_file_reports_error(lp, tmp_path):
     with pytest.raises(RuntimeError, match="missing required field"):
         bpy.ops.import_scene.lapose_poses(filepath=str(bad))
     assert submodule("blender_io").find_root(bpy.context.scene) is None
+
+
+def test_import_works_in_edit_mode(lp, tmp_path):
+    """Built with bpy.data: importing while another object is in Edit Mode works (no mode switch)."""
+    mesh = bpy.data.meshes.new("user mesh")
+    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])
+    obj = bpy.data.objects.new("user object", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.context.mode == "EDIT_MESH"
+    path = write_sequence(tmp_path, n_frames=2, footage=False)
+    assert bpy.ops.import_scene.lapose_poses(filepath=path) == {"FINISHED"}
+    assert bpy.context.mode == "EDIT_MESH"
+    assert len(submodule("blender_io").proxies(bpy.context.scene)) == 3
