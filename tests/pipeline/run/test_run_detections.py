@@ -146,3 +146,33 @@ def test_malformed_nocs(tmp_path):
     path.write_bytes(b"garbage")
     with pytest.raises(DetectionsFormatError):
         load_detections(str(path), frames)
+
+
+def test_gt_masks_from_sequence_layout(tmp_path):
+    import cv2
+
+    from lapose.formats import nocs_dataset as nd
+    from pipeline.run.detections import load_gt_detections
+
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "nocs").mkdir()
+    mask = np.full((20, 30), nd.BACKGROUND_ID, np.uint8)
+    mask[2:9, 4:12] = 1
+    mask[10:18, 15:25] = 2
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / "frames" / f"{i:06d}.png"), np.zeros((20, 30, 3), np.uint8))
+    nd.write_mask(str(tmp_path / "nocs" / "000001_mask.png"), mask)
+    nd.write_meta(str(tmp_path / "nocs" / "000001_meta.txt"), [nd.MetaRow(1, 6, "m"), nd.MetaRow(2, 0, "distractor")])
+    label = nd.make_label([6], [1], ["m"], np.array([[2, 4, 9, 12]]), np.array([0.2]), np.eye(3)[None],
+                          np.array([[0, 0, 1.0]]), sizes=np.array([[0.6, 0.6, 0.52]]))
+    nd.write_label(str(tmp_path / "nocs" / "000001_label.pkl"), label)
+    frames = list_frames(tmp_path)
+    dets = load_gt_detections(frames)
+    assert dets.for_frame(frames[0]) == []
+    (inst,) = dets.for_frame(frames[1])
+    assert inst.class_id == 6 and inst.bbox.tolist() == [2, 4, 9, 12] and inst.score == 1.0
+    extras = dets.extras_for(frames[1])
+    assert np.allclose(extras["gt_RTs"][0][:3, :3], 0.2 * np.eye(3)) and extras["gt_class_ids"].tolist() == [6]
+    with pytest.raises(ValueError, match="--gt-masks"):
+        (tmp_path / "other").mkdir()
+        load_gt_detections(_frames(tmp_path / "other"))
