@@ -200,8 +200,8 @@ def write_preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, prox
         if "bpy" not in sys.modules:
             os.environ.setdefault("BLENDER_USER_RESOURCES", os.path.join(tmp, "blender"))
             os.environ.setdefault("XDG_CACHE_HOME", os.path.join(tmp, "cache"))
-        import addon_utils  # noqa: PLC0415 - bpy on demand
-        import bpy  # noqa: PLC0415
+        import bpy  # noqa: PLC0415 - bpy on demand; it puts addon_utils on sys.path
+        import addon_utils  # noqa: PLC0415
 
         staging, _ = stage_extension(Path(tmp) / "repo")
         repo_module = "lapose_cli_tmp"

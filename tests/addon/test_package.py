@@ -117,13 +117,17 @@ sys.exit(1 if bad else 0)
     assert "HEAVY []" in proc.stdout
 
 
-def test_cli_scene_writes_blend_and_preview(tmp_path, capsys):
+def test_cli_scene_writes_blend_and_preview(tmp_path):
     from addon_testdata import write_sequence
     path = write_sequence(tmp_path / "seq", n_frames=2)
     blend = tmp_path / "out" / "preview.blend"
-    assert lapose_main(["addon", "scene", path, "--blend", str(blend), "--preview", str(tmp_path / "out" / "png"),
-                        "--samples", "1"]) == 0
-    assert "2 frames, 3 tracks" in capsys.readouterr().out
+    # A fresh process, as the pipeline or a user runs it (bpy not imported yet).
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "bur"), "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, "-m", "lapose", "addon", "scene", path, "--blend", str(blend),
+                           "--preview", str(tmp_path / "out" / "png"), "--samples", "1"],
+                          capture_output=True, text=True, timeout=180, env=env, cwd=str(repo_root()))
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "2 frames, 3 tracks" in proc.stdout
     assert sorted(p.name for p in (tmp_path / "out" / "png").iterdir()) == ["preview_0000.png", "preview_0001.png"]
     # The add-on is gone again; the saved scene opens with its camera, footage and keyed proxies.
     assert not _registered("import_scene.lapose_poses")
