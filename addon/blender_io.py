@@ -502,6 +502,9 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     for obj in existing.values():
         bpy.data.objects.remove(obj)
         removed += 1
+    for coll in list(root.children):   # categories that no longer have a track
+        if coll.get(TAG) == "category" and not coll.objects:
+            bpy.data.collections.remove(coll)
     # Frame records without instances still matter for export (frame list, image paths).
     root["lapose_records"] = json.dumps([{k: v for k, v in f.to_json().items() if k != "instances"}
                                          for f in frames])

@@ -115,6 +115,7 @@ def test_reimport_updates_in_place(lp, tmp_path):
     assert sorted(after) == [0, 1] and {k: before[k] for k in after} == {k: o.name for k, o in after.items()}
     assert len(bpy.data.cameras) == counts[1] and len(bpy.data.images) == counts[2]
     assert len(bpy.data.objects) == counts[0] - 1 and len(bpy.data.meshes) <= counts[4]
+    assert sorted(c.name for c in bio.find_root(scene).children) == ["LaPose bottle", "LaPose mug"]
     assert len(scene.lapose.items) == sum(len(r["instances"]) for r in records)
     R, t, size = bio.current_pose(after[0], bio.lapose_camera(scene), 2)
     np.testing.assert_allclose(t, inst.t * 1.5, atol=1e-6)
