@@ -163,3 +163,37 @@ def coord_2d_map(width: int, height: int) -> np.ndarray:
 def crop_coord_2d(width: int, height: int, center: tuple[float, float], size: float, out_size: int) -> np.ndarray:
     """(out, out, 2) C2D crop; pixels outside the frame get 0 (the frame-centre value)."""
     return crop_and_resize(coord_2d_map(width, height), center, size, out_size)
+
+
+def normalise_rgb(crop: np.ndarray) -> np.ndarray:
+    """uint8 H×W×3 RGB → float32 3×H×W normalised with ImageNet statistics (as every stream expects)."""
+    from lapose.model.config import IMAGENET_MEAN, IMAGENET_STD  # plain dataclasses, no torch
+
+    x = np.asarray(crop, dtype=np.float32) / 255.0
+    x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def instance_inputs(rgb: np.ndarray, mask: np.ndarray, crop: CropBox, out_res: int, conv_size: int | None,
+                    dino_size: int | None, scale_size: int | None = None) -> dict[str, np.ndarray]:
+    """Network inputs of one instance, all cut with the same square ``crop`` (nearest warps).
+
+    ``rgb`` H×W×3 uint8 (the full frame), ``mask`` H×W bool (the instance).  Returns float32
+    arrays: ``rgb_conv`` 3×c×c and ``rgb_dino`` 3×s×s (ImageNet-normalised; omitted when the
+    size is None), ``scale_crop`` 3×k×k (when ``scale_size``), ``coord2d`` 2×r×r, ``mask`` 1×r×r,
+    and the crop geometry ``crop_center`` (2,), ``crop_size`` (), ``box_wh`` (2,) in pixels.
+    """
+    rgb = np.asarray(rgb)
+    h, w = rgb.shape[:2]
+    out = {
+        "coord2d": np.ascontiguousarray(crop_coord_2d(w, h, crop.center, crop.size, out_res).transpose(2, 0, 1)),
+        "mask": crop_and_resize(np.asarray(mask, dtype=bool), crop.center, crop.size, out_res)[None].astype(
+            np.float32),
+        "crop_center": np.asarray(crop.center, np.float32),
+        "crop_size": np.asarray(crop.size, np.float32),
+        "box_wh": np.asarray(crop.box_wh, np.float32),
+    }
+    for key, size in (("rgb_conv", conv_size), ("rgb_dino", dino_size), ("scale_crop", scale_size)):
+        if size is not None:
+            out[key] = normalise_rgb(crop_and_resize(rgb, crop.center, crop.size, size))
+    return out

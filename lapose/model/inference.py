@@ -21,11 +21,11 @@ import torch
 
 from lapose import __version__
 from lapose.categories import category, mean_diagonal
-from lapose.data.crop import crop_and_resize, crop_coord_2d, inference_crop
+from lapose.data.crop import inference_crop, instance_inputs, normalise_rgb
 from lapose.geometry import Intrinsics
 
 from .checkpoint import load_checkpoint, load_scale_checkpoint, save_checkpoint, write_random_checkpoint
-from .config import IMAGENET_MEAN, IMAGENET_STD, ModelConfig
+from .config import ModelConfig
 from .decoding import decode_pose, normalise_size
 from .network import LaPoseNet, build_model
 from .scale_net import ScaleNet
@@ -76,12 +76,6 @@ def resolve_device(device: str | torch.device) -> torch.device:
     if dev.type not in ("cpu", "cuda"):
         raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {str(device)!r}")
     return dev
-
-
-def _normalise_rgb(crop: np.ndarray) -> np.ndarray:
-    x = crop.astype(np.float32) / 255.0
-    x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
-    return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
 def _file_id(path: str) -> str:
@@ -151,23 +145,12 @@ class PoseEstimator:
             crop = inference_crop(det.bbox, w, h)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
-        item = {
-            "coord2d": np.ascontiguousarray(crop_coord_2d(w, h, crop.center, crop.size, cfg.out_res).transpose(2, 0, 1)),
-            "mask": crop_and_resize(mask.astype(bool), crop.center, crop.size, cfg.out_res)[None].astype(np.float32),
-            "cat_index": cat.index,
-            "crop_center": np.asarray(crop.center, np.float32),
-            "crop_size": np.float32(crop.size),
-            "box_wh": np.asarray(crop.box_wh, np.float32),
-            "K": intr.K.astype(np.float32),
-        }
-        if cfg.uses_conv:
-            item["rgb_conv"] = _normalise_rgb(crop_and_resize(rgb, crop.center, crop.size, cfg.conv.img_size))
-        if cfg.uses_dino:
-            item["rgb_dino"] = _normalise_rgb(crop_and_resize(rgb, crop.center, crop.size, cfg.dino.img_size))
-        if self.scale_net is not None:
-            s = self.scale_net.cfg.img_size
-            item["scale_crop"] = _normalise_rgb(crop_and_resize(rgb, crop.center, crop.size, s))
-            item["scale_full"] = frame_index  # the resized frame is shared; filled per batch
+        item = instance_inputs(rgb, mask, crop, cfg.out_res, cfg.conv.img_size if cfg.uses_conv else None,
+                               cfg.dino.img_size if cfg.uses_dino else None,
+                               self.scale_net.cfg.img_size if self.scale_net is not None else None)
+        item["cat_index"] = cat.index
+        item["K"] = intr.K.astype(np.float32)
+        item["frame"] = frame_index  # the resized full frame for the scale net is shared per frame
         return item
 
     @staticmethod
@@ -202,9 +185,9 @@ class PoseEstimator:
             if self.scale_net is not None:
                 s = self.scale_net.cfg.img_size
                 for it in chunk:
-                    fi = it["scale_full"]
+                    fi = it["frame"]
                     if fi not in full_cache:
-                        full_cache[fi] = _normalise_rgb(cv2.resize(checked[fi][0], (s, s),
+                        full_cache[fi] = normalise_rgb(cv2.resize(checked[fi][0], (s, s),
                                                                    interpolation=cv2.INTER_LINEAR))
             results.extend(self._run(chunk, full_cache))
         out: list[list[PoseResult]] = [[] for _ in checked]
@@ -227,7 +210,7 @@ class PoseEstimator:
         if cfg.scale_agnostic:
             t_norm, s_norm = t_dec, normalise_size(out["size"])
             if self.scale_net is not None:
-                full = torch.as_tensor(np.stack([full_cache[it["scale_full"]] for it in chunk]), device=dev)
+                full = torch.as_tensor(np.stack([full_cache[it["frame"]] for it in chunk]), device=dev)
                 d = self.scale_net(stack("scale_crop"), full, cat, wh)
             else:
                 d = torch.as_tensor([mean_diagonal(int(c) + 1) for c in cat.tolist()], device=dev)

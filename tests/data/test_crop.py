@@ -87,3 +87,27 @@ def test_coord_2d_map():
     np.testing.assert_array_equal(crop, c2d[118:182, 168:232])
     edge = crop_coord_2d(640, 480, (0.0, 0.0), 64, 64)
     assert (edge[:32, :32] == 0).all()
+
+
+def test_instance_inputs_share_one_crop():
+    from lapose.data.crop import instance_inputs
+
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    mask = np.zeros((480, 640), bool)
+    mask[100:200, 150:300] = True
+    crop = inference_crop([100, 150, 200, 300], 640, 480)
+    out = instance_inputs(rgb, mask, crop, out_res=16, conv_size=64, dino_size=112, scale_size=32)
+    shapes = {k: v.shape for k, v in out.items()}
+    assert shapes == {"coord2d": (2, 16, 16), "mask": (1, 16, 16), "crop_center": (2,), "crop_size": (),
+                      "box_wh": (2,), "rgb_conv": (3, 64, 64), "rgb_dino": (3, 112, 112), "scale_crop": (3, 32, 32)}
+    assert all(v.dtype == np.float32 for v in out.values())
+    # the C2D value at the map centre is the normalised crop centre (225, 150)
+    np.testing.assert_allclose(out["coord2d"][:, 8, 8], [(225 - 319.5) / 319.5, (150 - 239.5) / 239.5], rtol=1e-6)
+    # the crop is 240 px for a 150×100 box: mask covers 150/240 of the width
+    assert out["mask"][0, 8].sum() == 10 and out["mask"][0, :, 8].sum() in (6, 7)
+    # ImageNet normalisation of the RGB crop (pixel at the crop centre)
+    centre = rgb[150, 225] / 255.0
+    np.testing.assert_allclose(out["rgb_conv"][:, 32, 32], (centre - [0.485, 0.456, 0.406]) / [0.229, 0.224, 0.225],
+                               rtol=1e-5)
+    assert "rgb_dino" not in instance_inputs(rgb, mask, crop, 16, 64, None)
