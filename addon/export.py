@@ -24,21 +24,33 @@ def _same(a, b, tol) -> bool:
     return bool(np.abs(np.asarray(a) - np.asarray(b)).max() <= tol)
 
 
-def corrected_instances(scene, frame: int) -> list[poses_format.PoseInstance]:
+class SceneSnapshot:
+    """Decoded per-proxy records and review flags of a scene, read once (exports touch every frame)."""
+
+    def __init__(self, scene) -> None:
+        self.scene = scene
+        self.camera = bio.lapose_camera(scene)
+        self.proxies = sorted(bio.proxies(scene).items())
+        self.frames = {track: bio.frames_data(obj) for track, obj in self.proxies}
+        self.items = {(item.track_id, item.frame): item for item in scene.lapose.items}
+        self.symmetric = {track: review.symmetric_track(obj) for track, obj in self.proxies}
+
+
+def corrected_instances(scene, frame: int, snapshot: SceneSnapshot | None = None) -> list[poses_format.PoseInstance]:
     """The instances of ``frame`` as they stand in the scene (edits, flags and scale applied)."""
-    cam = bio.lapose_camera(scene)
+    snap = snapshot or SceneSnapshot(scene)
     out = []
-    for track_id, obj in sorted(bio.proxies(scene).items()):
-        data = bio.frames_data(obj)
+    for track_id, obj in snap.proxies:
+        data = snap.frames[track_id]
         if frame not in data:
             continue
         orig = poses_format.PoseInstance.from_json(data[frame]["orig"])
         d = data[frame]["d"]
-        R, t, size = bio.current_pose(obj, cam, frame)
-        _, item = review.find_item(scene, track_id, frame)
+        R, t, size = bio.current_pose(obj, snap.camera, frame)
+        item = snap.items.get((track_id, frame))
         verified = bool(item.verified) if item is not None else orig.verified
         flagged = bool(item.corrected) if item is not None else orig.corrected
-        if review.symmetric_track(obj):
+        if snap.symmetric[track_id]:
             R = review.lock_symmetry_twist(R, orig.R)
         changed = not (_same(R, orig.R, UNCHANGED_ROTATION_TOL) and _same(t, orig.t, UNCHANGED_TRANSLATION_TOL)
                        and _same(size, orig.size, UNCHANGED_TRANSLATION_TOL) and d == orig.d)
@@ -76,6 +88,7 @@ def export_poses(scene, filepath: str, overwrite: bool = False) -> Path:
     if target.exists() and not overwrite:
         raise FileExistsError(f"{target} exists; enable overwrite or choose another name")
     frames = []
+    snapshot = SceneSnapshot(scene)
     src_dir = Path(src).parent if src else target.parent
     for rec in bio.frame_records(scene):
         image = rec["image"]
@@ -87,7 +100,7 @@ def export_poses(scene, filepath: str, overwrite: bool = False) -> Path:
                 image = absolute
         frames.append(poses_format.FramePoses(
             frame=rec["frame"], image=image, K=rec["K"], width=rec["width"], height=rec["height"],
-            instances=corrected_instances(scene, rec["frame"]), video_frame=rec.get("video_frame"),
+            instances=corrected_instances(scene, rec["frame"], snapshot), video_frame=rec.get("video_frame"),
             extra=rec.get("extra")))
     return poses_format.write_poses(target, frames, overwrite=True)
 
@@ -250,11 +263,12 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     data_scene = _data_scene(scene, intr)
     nocs_mat, id_mat = _nocs_material(), _id_depth_material()
     written, models = [], {}
+    snapshot = SceneSnapshot(scene)
     tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
     try:
         for rec in records:
             frame = rec["frame"]
-            insts = corrected_instances(scene, frame)
+            insts = corrected_instances(scene, frame, snapshot)
             if not insts:
                 continue
             if only_reviewed and not all(i.verified or i.corrected for i in insts):
