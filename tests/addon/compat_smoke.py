@@ -1,4 +1,4 @@
-"""End-to-end smoke run of the built extension under any bpy (run as a script by test_bpy_versions.py).
+"""End-to-end smoke run of the built extension under any bpy (run as a script by test_addon_bpy_versions.py).
 
 Usage: ``python compat_smoke.py STAGING_PARENT WORK_DIR`` with an interpreter that has ``bpy``
 and numpy, and the repository root on ``PYTHONPATH``.  Prints ``SMOKE OK <bpy version>`` on success.

@@ -1,5 +1,5 @@
 """AR preview rendering: video output and the shadow catcher (the overlay accuracy check is in
-test_generated_sequence.py)."""
+test_addon_generated_sequence.py)."""
 import pytest
 
 bpy = pytest.importorskip("bpy")
