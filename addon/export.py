@@ -33,7 +33,6 @@ class SceneSnapshot:
         self.proxies = sorted(bio.proxies(scene).items())
         self.frames = {track: bio.frames_data(obj) for track, obj in self.proxies}
         self.items = {(item.track_id, item.frame): item for item in scene.lapose.items}
-        self.symmetric = {track: review.symmetric_track(obj) for track, obj in self.proxies}
 
 
 def corrected_instances(scene, frame: int, snapshot: SceneSnapshot | None = None) -> list[poses_format.PoseInstance]:
@@ -50,7 +49,7 @@ def corrected_instances(scene, frame: int, snapshot: SceneSnapshot | None = None
         item = snap.items.get((track_id, frame))
         verified = bool(item.verified) if item is not None else orig.verified
         flagged = bool(item.corrected) if item is not None else orig.corrected
-        if snap.symmetric[track_id]:
+        if review.symmetric_track(obj, frame, data):
             R = review.lock_symmetry_twist(R, orig.R)
         changed = not (_same(R, orig.R, UNCHANGED_ROTATION_TOL) and _same(t, orig.t, UNCHANGED_TRANSLATION_TOL)
                        and _same(size, orig.size, UNCHANGED_TRANSLATION_TOL) and d == orig.d)

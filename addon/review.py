@@ -161,7 +161,7 @@ def nudge(scene, obj, frame: int, mode: str, axis: str, direction: float, coarse
         t = t.copy()
         t[k] += step
     elif mode == "ROTATE":
-        if k == 1 and symmetric_track(obj):
+        if k == 1 and symmetric_track(obj, frame):
             return False
         angle = math.radians(ROTATION_STEPS[int(coarse)]) * float(np.sign(direction))
         R = R @ axis_angle_to_matrix(np.eye(3)[k] * angle)
@@ -172,10 +172,17 @@ def nudge(scene, obj, frame: int, mode: str, axis: str, direction: float, coarse
     return True
 
 
-def symmetric_track(obj) -> bool:
-    """True when the proxy's category is y-symmetric (mugs: only with ``handle_visible`` False)."""
-    handle = obj.get("lapose_handle_visible", True)
-    return is_symmetric(obj["lapose_category"], handle_visible=bool(handle))
+def symmetric_track(obj, frame: int, data: dict | None = None) -> bool:
+    """True when the proxy's pose at ``frame`` is defined only up to a rotation about its y axis.
+
+    bottle, bowl, can always; a mug when that frame's record says ``handle_visible: false``.
+    """
+    category = obj["lapose_category"]
+    if category != "mug":
+        return is_symmetric(category)
+    data = bio.frames_data(obj) if data is None else data
+    handle = data.get(frame, {}).get("orig", {}).get("handle_visible", True)
+    return is_symmetric(category, handle_visible=bool(handle))
 
 
 def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:

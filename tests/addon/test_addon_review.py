@@ -88,6 +88,15 @@ def test_symmetric_lock(lp, tmp_path):
     Rm0 = bio.current_pose(mug, cam, 1)[0]
     assert bpy.ops.lapose.nudge(mode="ROTATE", axis="Y", direction=1, coarse=True) == {"FINISHED"}
     assert abs(geodesic_angle_deg(Rm0, bio.current_pose(mug, cam, 1)[0]) - 15.0) < 1e-3
+    # A mug whose handle is hidden in a frame is symmetric in that frame only.
+    data = bio.frames_data(mug)
+    data[2]["orig"]["handle_visible"] = False
+    bio.store_frames_data(mug, data)
+    scene.frame_set(2)
+    assert bpy.ops.lapose.nudge(mode="ROTATE", axis="Y", direction=1) == {"CANCELLED"}
+    scene.frame_set(3)
+    assert bpy.ops.lapose.nudge(mode="ROTATE", axis="Y", direction=1) == {"FINISHED"}
+    scene.frame_set(1)
     # A gizmo-style twist about the bottle's own y axis is ignored on export ...
     review.set_pose(scene, bottle, 1, R0 @ rot_y(33.0), t0, bio.current_pose(bottle, cam, 1)[2])
     # ... while a tilt of its axis is kept.
