@@ -12,13 +12,33 @@ bpy = pytest.importorskip("bpy")
 
 import lapose  # noqa: E402
 from lapose.cli.addon import VENDOR_DIR, check_imports, repo_root  # noqa: E402
-from lapose.cli.main import main as lapose_main  # noqa: E402
+from lapose.cli import addon as addon_cli  # noqa: E402
+from lapose.cli.main import CommandError  # noqa: E402
 
 pytestmark = pytest.mark.blender
 
 OPERATORS = ["import_scene.lapose_poses", "lapose.export_poses", "lapose.export_training", "lapose.render_preview",
              "lapose.next_uncertain", "lapose.set_flag", "lapose.nudge", "lapose.key_pose", "lapose.set_track_size",
              "lapose.copy_pose"]
+
+
+#: ``lapose addon ...`` through this module's own parser only, so these tests do not depend on the
+#: other sub-commands registered in lapose/cli/main.py.
+ADDON_CLI = """import argparse, sys
+from lapose.cli import addon
+parser = argparse.ArgumentParser(prog="lapose")
+addon.register(parser.add_subparsers(dest="command"))
+args = parser.parse_args(sys.argv[1:])
+sys.exit(args.func(args))
+"""
+
+
+def addon_command(argv: list[str]) -> int:
+    import argparse
+    parser = argparse.ArgumentParser(prog="lapose")
+    addon_cli.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    return args.func(args)
 
 
 def _registered(idname: str) -> bool:
@@ -57,10 +77,12 @@ def test_check_imports_flags_torch(tmp_path):
     assert check_imports(tmp_path) == ["bad.py: imports torch"]
 
 
-def test_cli_build_refuses_foreign_folder(tmp_path, capsys):
+def test_cli_build_refuses_foreign_folder(tmp_path):
     (tmp_path / "lapose_studio").mkdir()
-    assert lapose_main(["addon", "build", "--out", str(tmp_path)]) == 2
-    assert "was not made by" in capsys.readouterr().err
+    (tmp_path / "lapose_studio" / "mine.txt").write_text("user data")
+    with pytest.raises(CommandError, match="was not made by"):
+        addon_command(["addon", "build", "--out", str(tmp_path)])
+    assert (tmp_path / "lapose_studio" / "mine.txt").read_text() == "user data"
 
 
 def test_zip_installs_registers_and_uninstalls(built, tmp_path):
@@ -123,7 +145,7 @@ def test_cli_scene_writes_blend_and_preview(tmp_path):
     blend = tmp_path / "out" / "preview.blend"
     # A fresh process, as the pipeline or a user runs it (bpy not imported yet).
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "bur"), "XDG_CACHE_HOME": str(tmp_path / "cache")}
-    proc = subprocess.run([sys.executable, "-m", "lapose", "addon", "scene", path, "--blend", str(blend),
+    proc = subprocess.run([sys.executable, "-c", ADDON_CLI, "addon", "scene", path, "--blend", str(blend),
                            "--preview", str(tmp_path / "out" / "png"), "--samples", "1"],
                           capture_output=True, text=True, timeout=180, env=env, cwd=str(repo_root()))
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
