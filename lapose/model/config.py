@@ -158,12 +158,12 @@ class ModelConfig:
             raise ValueError("size_head_features='conv' needs the conv stream (streams='both' or 'conv')")
         if self.out_res % 8 or self.out_res < 8:
             raise ValueError(f"out_res must be a multiple of 8 (three stride-2 PnP convs), got {self.out_res}")
-        if self.uses_conv or self.has_variance:
-            # The variance head also upsamples the conv features when the conv stream exists.
+        if self.uses_conv:
+            # The NOCS decoder (and the variance head's context) upsample stage-4 features by 2^k.
             ratio = self.out_res / max(self.conv.img_size // 32, 1)
-            if self.uses_conv and (self.conv.img_size % 32 or not _is_pow2_ratio(ratio) or ratio < 2):
+            if self.conv.img_size % 32 or not _is_pow2_ratio(ratio) or ratio < 2:
                 raise ValueError(
-                    f"conv.img_size/32 must divide out_res by a power of two >= 2: img_size={self.conv.img_size},"
+                    f"out_res must be conv.img_size/32 times a power of two >= 2: img_size={self.conv.img_size},"
                     f" out_res={self.out_res}")
         if self.uses_dino:
             if self.dino.img_size % self.dino.patch_size:

@@ -145,3 +145,9 @@ def test_invalid_configs_raise():
     with pytest.raises(ValueError, match="DINO grid"):
         tiny.replace(dino=tiny.dino.__class__(img_size=98, embed_dim=64, depth=2, num_heads=2))
     assert type(tiny).from_dict(tiny.to_dict()) == tiny
+
+
+def test_conv_size_must_fit_the_maps():
+    tiny = PRESETS["tiny"]
+    with pytest.raises(ValueError, match="conv.img_size/32"):
+        tiny.replace(conv=tiny.conv.__class__(arch="convnext_atto", img_size=80))
