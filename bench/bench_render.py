@@ -7,7 +7,10 @@ mask, depth, meta, label) and reports
 * ``wall_img_per_s``: images / wall time of the whole command (worker start-up included);
 * ``steady_img_per_s``: images finished after the first one, per second between the first
   and the last finish (what a long run converges to);
-* the median per-image stage times from the completion record.
+* the median per-image stage times from the completion record;
+* ``worker_cpu_s_per_image``: CPU seconds (user + system) of the worker processes per image,
+  and ``img_per_s_if_2_free_cores`` = 2 / that: the rate two cores would give if nothing else
+  ran (start-up included; an estimate when the machine is shared, not a measurement).
 
 It also writes a 4×4 contact sheet of the colour images.  ``--quality`` adds a small
 speed/quality table: the same scenes rendered in this process with several sample counts,
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import sys
@@ -60,10 +64,14 @@ def throughput(args) -> dict:
     config = GenerateConfig(out=out, images=args.images, seed=args.seed, workers=args.workers,
                             threads_per_worker=args.threads, render=render, scene=SceneConfig(), progress=True)
     load_before = os.getloadavg()[0]
+    usage_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     generate(config)
     wall = time.perf_counter() - start
+    usage_after = resource.getrusage(resource.RUSAGE_CHILDREN)
     load_after = os.getloadavg()[0]
+    # CPU seconds of the (joined) worker processes: a load-independent cost per image.
+    cpu_seconds = (usage_after.ru_utime + usage_after.ru_stime) - (usage_before.ru_utime + usage_before.ru_stime)
     records = read_records(out, "train")
     finished = sorted(r["finished_at"] for r in records.values())
     steady = (len(finished) - 1) / (finished[-1] - finished[0]) if len(finished) > 1 else float("nan")
@@ -77,6 +85,8 @@ def throughput(args) -> dict:
             "denoiser_quality": args.denoiser_quality, "wall_s": round(wall, 2),
             "wall_img_per_s": round(args.images / wall, 3), "steady_img_per_s": round(steady, 3),
             "median_stage_s": {k: round(v, 3) for k, v in stages.items()}, "cpu_count": os.cpu_count(),
+            "worker_cpu_s_per_image": round(cpu_seconds / args.images, 3),
+            "img_per_s_if_2_free_cores": round(2.0 * args.images / cpu_seconds, 3),
             "loadavg_1min_before": load_before, "loadavg_1min_after": load_after, "contact_sheet": sheet}
 
 

@@ -42,8 +42,8 @@ def _add_render_options(parser: argparse.ArgumentParser) -> None:
                         help="Cycles samples per pixel of the colour image (default 2; denoised)")
     parser.add_argument("--no-denoise", action="store_true", help="turn OpenImageDenoise off")
     parser.add_argument("--denoiser-quality", choices=("HIGH", "BALANCED", "FAST"), default="BALANCED")
-    parser.add_argument("--png-compression", type=int, default=15, metavar="PERCENT",
-                        help="PNG compression 0-100 (higher: smaller files, slower); default 15")
+    parser.add_argument("--png-compression", type=int, default=1, metavar="LEVEL",
+                        help="PNG compression level 0-9 of the colour images (9: smallest, slowest); default 1")
     parser.add_argument("--workers", type=int, default=2, help="worker processes, each with its own Blender")
     parser.add_argument("--threads", type=int, default=0, help="Cycles threads per worker (0: cores / workers)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar or progress lines")
@@ -105,11 +105,11 @@ def _object_range(text: str) -> tuple[int, int]:
 def _render_config(args):
     from pipeline.synth.render import RenderConfig
 
-    if not 0 <= args.png_compression <= 100:
-        raise ValueError(f"--png-compression must be 0..100, got {args.png_compression}")
+    if not 0 <= args.png_compression <= 9:
+        raise ValueError(f"--png-compression must be 0..9, got {args.png_compression}")
     return RenderConfig(samples=2 if args.samples is None else args.samples, denoise=not args.no_denoise,
-                        denoiser_quality=args.denoiser_quality, png_compression=args.png_compression,
-                        data_png_compression=max(1, round(args.png_compression * 9 / 100)))
+                        denoiser_quality=args.denoiser_quality, color_png_level=args.png_compression,
+                        data_png_level=max(3, args.png_compression))
 
 
 def _list_images(folder: str | None) -> tuple[str, ...]:

@@ -6,7 +6,8 @@ processes only (each one runs ``import bpy`` itself, lazily in :class:`Renderer`
 Two renders per image, on the same Blender scene:
 
 1. **RGB**: Principled materials, sun/point lights, ``Standard`` view transform,
-   ``samples`` paths per pixel, OpenImageDenoise on the CPU, 8-bit PNG.
+   ``samples`` paths per pixel, OpenImageDenoise on the CPU, 8-bit PNG (Blender writes a BMP,
+   OpenCV encodes the PNG: cheaper than Blender's PNG writer).
 2. **Data**: every object gets one emission material whose colour is its mesh-local
    coordinate + 0.5 (meshes are stored in the normalised NOCS frame, the object scale is the
    metric diagonal, so the colour *is* the NOCS coordinate + 0.5), ``Raw`` view transform,
@@ -46,10 +47,10 @@ class RenderConfig:
     max_bounces: int = 3
     #: Cycles threads of this process (0 = all cores).
     threads: int = 1
-    #: Blender PNG compression of the colour image, percent (0 = fastest, largest).
-    png_compression: int = 15
-    #: OpenCV PNG compression level of the coord/mask/depth images (0..9).
-    data_png_compression: int = 3
+    #: OpenCV PNG compression level (0..9) of the colour image (1: fast; 9: about 5 % smaller, slower).
+    color_png_level: int = 1
+    #: OpenCV PNG compression level (0..9) of the coord/mask/depth images.
+    data_png_level: int = 3
     #: Instances with fewer visible pixels are left out of the label (as the NOCS preparation does).
     min_label_pixels: int = 64
     #: Base Cycles seed (each image adds its index, so noise patterns differ between images).
@@ -62,6 +63,9 @@ class RenderConfig:
             raise ValueError(f"denoiser_quality must be HIGH, BALANCED or FAST, got {self.denoiser_quality!r}")
         if self.threads < 0:
             raise ValueError("threads must be >= 0")
+        for name in ("color_png_level", "data_png_level"):
+            if not 0 <= getattr(self, name) <= 9:
+                raise ValueError(f"{name} must be in 0..9, got {getattr(self, name)}")
 
 
 @dataclass
@@ -354,12 +358,11 @@ class Renderer:
         for ob in self.scene.objects:
             if ob.type == "LIGHT":
                 ob.hide_render = False
+        # Blender writes an uncompressed BMP; OpenCV's PNG encoder then costs less CPU than Blender's.
         settings = scene.render.image_settings
         settings.media_type = "IMAGE"
-        settings.file_format = "PNG"
+        settings.file_format = "BMP"
         settings.color_mode = "RGB"
-        settings.color_depth = "8"
-        settings.compression = int(self.config.png_compression)
 
     def _set_data_mode(self) -> None:
         scene = self.scene
@@ -387,11 +390,22 @@ class Renderer:
         settings.exr_codec = "NONE"
 
     def render_rgb(self, path: str) -> float:
-        """Render the colour image to ``path`` (PNG, 8 bit RGB); returns seconds."""
+        """Render the colour image and write it to ``path`` (PNG, 8 bit RGB, atomically); returns seconds."""
+        import cv2  # noqa: PLC0415
+
         start = time.perf_counter()
         self._set_rgb_mode()
-        self.scene.render.filepath = path
+        bmp = os.path.join(self.staging_dir, f"color_{os.getpid()}.bmp")
+        self.scene.render.filepath = bmp
         self.bpy.ops.render.render(write_still=True)
+        try:
+            bgr = cv2.imread(bmp, cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise RuntimeError(f"Blender wrote no readable colour image to {bmp}")
+        finally:
+            if os.path.exists(bmp):
+                os.unlink(bmp)
+        nd.atomic_write_bytes(path, nd.encode_png(bgr, self.config.color_png_level))
         return time.perf_counter() - start
 
     def _render_exr(self, material, name: str) -> np.ndarray:
@@ -488,9 +502,9 @@ class Renderer:
         start = time.perf_counter()
         label, meta_rows, coord_mask, mask = labels_from_render(spec, self.T_world_cam, data, self.config)
         cfg = self.config
-        nd.write_coord(files["coord"], data.nocs, coord_mask, cfg.data_png_compression)
-        nd.write_mask(files["mask"], mask, cfg.data_png_compression)
-        nd.write_depth(files["depth"], data.depth, cfg.data_png_compression)
+        nd.write_coord(files["coord"], data.nocs, coord_mask, cfg.data_png_level)
+        nd.write_mask(files["mask"], mask, cfg.data_png_level)
+        nd.write_depth(files["depth"], data.depth, cfg.data_png_level)
         nd.write_meta(files["meta"], meta_rows)
         for path in (extra_files or {}).values():
             os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
