@@ -77,6 +77,8 @@ class IMPORT_SCENE_OT_lapose_poses(bpy.types.Operator, ImportHelper):
     filter_glob: StringProperty(default="*.jsonl", options={"HIDDEN"})
     proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="BOX")
     footage: BoolProperty(name="Footage", default=True, description="Load the frames as camera background")
+    auto_key: BoolProperty(name="Auto-key edits", default=True,
+                           description="Turn on auto-keying in this scene so gizmo edits of a proxy stick to the frame")
 
     def execute(self, context):
         try:
@@ -86,6 +88,8 @@ class IMPORT_SCENE_OT_lapose_poses(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         review.rebuild_items(context.scene)
         context.scene.lapose.review_started = False
+        if self.auto_key:
+            context.scene.tool_settings.use_keyframe_insert_auto = True
         self.report({"INFO"}, "LaPose: {frames} frames, {tracks} tracks ({created} new, {updated} updated, "
                               "{removed} removed)".format(**summary))
         return {"FINISHED"}

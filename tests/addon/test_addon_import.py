@@ -93,6 +93,7 @@ def test_import_builds_scene(lp, tmp_path):
                     for k in fc.keyframe_points})
     assert keyed == [0, 1, 2, 3]
     assert len(scene.lapose.items) == sum(len(make_instances(f)) for f in range(5))
+    assert scene.tool_settings.use_keyframe_insert_auto   # gizmo edits are keyed on their frame
 
 
 def test_reimport_updates_in_place(lp, tmp_path):
