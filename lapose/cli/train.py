@@ -1,0 +1,125 @@
+"""``lapose train`` and ``lapose train-scale``: train the pose network / the scale net (docs/training.md)."""
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def parse_mix(text: str | None, n_sources: int) -> list[float]:
+    """``--mix`` ``3:1`` (or ``3,1``; a single number R means R:1 for two sources) → one weight per source."""
+    if text is None:
+        return [1.0] * n_sources
+    parts = [p for p in text.replace(",", ":").split(":") if p.strip()]
+    try:
+        weights = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"--mix {text!r}: expected weights like 3:1") from None
+    if len(weights) == 1 and n_sources == 2:
+        weights = [weights[0], 1.0]
+    if len(weights) != n_sources:
+        raise ValueError(f"--mix {text!r} gives {len(weights)} weights for {n_sources} --data sources")
+    if any(w <= 0 for w in weights):
+        raise ValueError(f"--mix {text!r}: weights must be positive")
+    return weights
+
+
+def parse_frame_size(text: str | None) -> tuple[int, int] | None:
+    """``640x480`` → (640, 480); None stays None."""
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--frame-size {text!r}: expected WIDTHxHEIGHT, e.g. 640x480") from None
+    if w < 2 or h < 2:
+        raise ValueError(f"--frame-size {text!r}: width and height must be >= 2")
+    return w, h
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", action="append", required=True,
+                   help="NOCS-layout folder with <split>_list.txt (repeat to mix several; see --mix)")
+    p.add_argument("--mix", default=None, help="mixing weights of the --data folders, e.g. 3:1 (default equal)")
+    p.add_argument("--split", default="train", help="list file to read in every --data folder (default train)")
+    p.add_argument("--frame-size", default=None,
+                   help="resample frames to WIDTHxHEIGHT before cropping (e.g. 640x480 for half-size renders)")
+    p.add_argument("--out", required=True, help="run folder (log.csv, last.pt, the final checkpoint)")
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--samples-per-epoch", type=int, default=None,
+                   help="instances per epoch (default: all instances of all sources)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (schedule fits it)")
+    p.add_argument("--time-budget-min", type=float, default=None,
+                   help="wall-clock budget in minutes: the step count is fitted to it after each epoch")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--warmup-steps", type=int, default=100, help="linear warm-up steps (official 100)")
+    p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto (a visible GPU, else CPU), cpu or cuda[:N]")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last finished epoch")
+    p.add_argument("--no-augment", action="store_true", help="no colour augmentation / mask noise (DZI stays)")
+    p.add_argument("--refresh-sources", action="store_true",
+                   help="re-read the list files every epoch (train while the generator is still adding images)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train", help="train the LaPose pose network on NOCS-layout data",
+                              description="Train the pose network (Ranger, lr 1e-3, warm-up, flat + cosine from 72%%, "
+                                          "grad clip 5); writes OUT/model.pt.")
+    p.add_argument("--preset", default="small", help="model preset: paper, small or tiny (default small)")
+    p.add_argument("--ablation", default=None, help="paper ablation row A-G on top of the preset")
+    p.add_argument("--init", default=None, help="start from this pose checkpoint (fine-tuning; same architecture)")
+    p.add_argument("--dino-weights", default=None, help="local DINOv2 weights file (the stream is then frozen)")
+    p.add_argument("--conv-weights", default=None, help="local ConvNeXt weights file")
+    _common(p)
+    p.set_defaults(func=run_train)
+
+    s = subparsers.add_parser("train-scale", help="train the scale net (metric box diagonal d)",
+                              description="Train the scale net of a preset; writes OUT/scale.pt.")
+    s.add_argument("--preset", default="small", help="preset whose scale-net configuration is used")
+    s.add_argument("--init", default=None, help="start from this scale (or pose+scale) checkpoint")
+    _common(s)
+    s.set_defaults(func=run_train_scale)
+
+
+def _config(args):
+    from lapose.data.dataset import SourceSpec
+    from lapose.training import OptimConfig, TrainConfig
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(int(args.threads))
+    weights = parse_mix(args.mix, len(args.data))
+    size = parse_frame_size(args.frame_size)
+    sources = tuple(SourceSpec(root=d, split=args.split, weight=w, frame_size=size) for d, w in zip(args.data, weights))
+    return TrainConfig(out=args.out, sources=sources, preset=args.preset, ablation=getattr(args, "ablation", None),
+                       epochs=args.epochs, batch_size=args.batch_size, samples_per_epoch=args.samples_per_epoch,
+                       workers=args.workers, seed=args.seed, device=args.device, init=args.init, resume=args.resume,
+                       dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
+                       augment=not args.no_augment, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
+                       progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
+                       time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min)
+
+
+def _report(result) -> None:
+    print(json.dumps({"out": result.out, "steps": result.steps, "epochs_done": result.epochs_done,
+                      "seconds": round(result.seconds, 1), "samples_per_s": round(result.samples_per_second, 3),
+                      "final": result.final, "first_total": result.first_losses.get("total"),
+                      "last_total": result.last_losses.get("total")}))
+
+
+def run_train(args) -> int:
+    from lapose.training import train
+
+    _report(train(_config(args)))
+    return 0
+
+
+def run_train_scale(args) -> int:
+    from lapose.training import train_scale
+
+    _report(train_scale(_config(args)))
+    return 0

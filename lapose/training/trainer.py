@@ -1,0 +1,458 @@
+"""Training of the LaPose pose network and of the scale net (``lapose train`` / ``lapose train-scale``).
+
+Optimisation follows the official code (docs/training.md):
+
+* Ranger-style: timm ``RAdam`` (β = (0.95, 0.999), ε = 1e−5, no weight decay) inside timm
+  ``Lookahead`` (k = 6, α = 0.5), with gradient centralisation of every gradient of a tensor with
+  more than one dimension (mean over all dimensions but the first removed) before the step;
+* lr 1e−3, linear warm-up over the first 100 steps from 0.001·lr, flat, then cosine to 0 from
+  72 % of the steps (stepped every iteration);
+* gradient-norm clipping at 5.
+
+A run folder holds ``train_config.json``, ``log.csv`` (one row per step, every loss term),
+``last.pt`` (the full training state after each finished epoch: ``--resume`` continues from it
+after a kill) and, at the end, ``model.pt`` (a :mod:`lapose.model.checkpoint` pose checkpoint
+that ``lapose eval`` and ``lapose run`` load) or ``scale.pt`` for the scale net.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from lapose.data.dataset import MixedSampler, NocsInstanceDataset, SampleConfig, SourceSpec, collate
+
+logger = logging.getLogger("lapose.training")
+
+LOSS_TERMS = ("total", "rotation", "translation", "size", "point_matching", "coord_conv", "coord_dino")
+
+
+# ------------------------------------------------------------------------------------------
+# Configuration
+# ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class OptimConfig:
+    """Ranger-style optimiser and the flat-then-cosine schedule (official values as defaults)."""
+
+    lr: float = 1e-3
+    betas: tuple[float, float] = (0.95, 0.999)
+    eps: float = 1e-5
+    lookahead_k: int = 6
+    lookahead_alpha: float = 0.5
+    gradient_centralisation: bool = True
+    warmup_steps: int = 100
+    warmup_factor: float = 0.001
+    anneal_start: float = 0.72
+    grad_clip: float = 5.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run.  ``sources`` are mixed at their ``weight``s; an epoch has
+    ``samples_per_epoch`` instances (default: the number of instances of all sources)."""
+
+    out: str
+    sources: tuple[SourceSpec, ...]
+    preset: str = "small"
+    ablation: str | None = None
+    epochs: int = 10
+    batch_size: int = 16
+    samples_per_epoch: int | None = None
+    workers: int = 2
+    seed: int = 0
+    device: str = "auto"
+    init: str | None = None
+    resume: bool = False
+    dino_weights: str | None = None
+    conv_weights: str | None = None
+    augment: bool = True
+    #: Re-read every source's list file at the start of each epoch (train while a generator adds images).
+    refresh_sources: bool = False
+    max_steps: int | None = None
+    #: Wall-clock budget in seconds: the step count is re-fitted to it after every epoch while
+    #: the schedule is still flat, so the cosine anneal ends inside the budget.
+    time_budget_s: float | None = None
+    progress: bool = True
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def resolve_training_device(device: str) -> torch.device:
+    """``auto`` → the first CUDA GPU when one is visible, else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    from lapose.model.inference import resolve_device
+
+    return resolve_device(device)
+
+
+# ------------------------------------------------------------------------------------------
+# Optimiser and schedule
+# ------------------------------------------------------------------------------------------
+def build_optimizer(params, config: OptimConfig) -> torch.optim.Optimizer:
+    """timm RAdam wrapped in timm Lookahead (the Ranger 2020 recipe without its own weight decay)."""
+    from timm.optim import Lookahead, RAdam
+
+    base = RAdam(params, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=0.0)
+    return Lookahead(base, alpha=config.lookahead_alpha, k=config.lookahead_k)
+
+
+@torch.no_grad()
+def centralise_gradients(params) -> None:
+    """Gradient centralisation: subtract, for every tensor with ndim > 1, its gradient's mean over
+    all dimensions but the first (conv and linear weights)."""
+    for p in params:
+        if p.grad is not None and p.grad.ndim > 1:
+            p.grad.sub_(p.grad.mean(dim=tuple(range(1, p.grad.ndim)), keepdim=True))
+
+
+def lr_factor(step: int, total_steps: int, config: OptimConfig) -> float:
+    """Learning-rate multiplier at (0-based) ``step``: linear warm-up, flat, cosine from ``anneal_start``."""
+    total = max(int(total_steps), 1)
+    if step < config.warmup_steps:
+        alpha = step / max(config.warmup_steps, 1)
+        warm = config.warmup_factor * (1 - alpha) + alpha
+    else:
+        warm = 1.0
+    start = config.anneal_start * total
+    if step < start:
+        return warm
+    progress = min((step - start) / max(total - start, 1e-9), 1.0)
+    return warm * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+# ------------------------------------------------------------------------------------------
+# Files
+# ------------------------------------------------------------------------------------------
+def atomic_torch_save(obj, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temp file in the same folder, then ``os.replace``."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+class CsvLog:
+    """``log.csv`` with a fixed header; on resume, rows after the resumed step are dropped."""
+
+    def __init__(self, path: Path, fields: list[str], keep_until_step: int | None) -> None:
+        self.path, self.fields = path, fields
+        rows = []
+        if keep_until_step is not None and path.exists():
+            with open(path, newline="") as handle:
+                rows = [r for r in csv.DictReader(handle) if int(r["step"]) <= keep_until_step]
+        with open(path, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(rows)
+        self._handle = open(path, "a", newline="")
+        self._writer = csv.DictWriter(self._handle, fieldnames=fields, extrasaction="ignore")
+
+    def write(self, row: dict) -> None:
+        self._writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        self._handle.flush()
+
+    def close(self) -> None:
+        self._handle.close()
+
+
+def read_log(path: str | os.PathLike) -> list[dict]:
+    """Rows of a ``log.csv`` as dicts of floats (empty fields → NaN)."""
+    with open(path, newline="") as handle:
+        return [{k: (float(v) if v not in ("", None) else float("nan")) for k, v in row.items()}
+                for row in csv.DictReader(handle)]
+
+
+# ------------------------------------------------------------------------------------------
+# Batches → losses
+# ------------------------------------------------------------------------------------------
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def pose_losses(model, batch: dict) -> dict[str, torch.Tensor]:
+    """All LaPose loss terms of a collated batch (:func:`lapose.data.dataset.collate`)."""
+    from lapose.losses import PoseTargets, lapose_loss
+
+    cfg = model.config
+    out = model(rgb_conv=batch.get("rgb_conv"), rgb_dino=batch.get("rgb_dino"), coord2d=batch["coord2d"],
+                mask=batch["mask"], cat_index=batch["cat_index"])
+    targets = PoseTargets(nocs=batch["nocs"], mask=batch["mask_gt"], R=batch["R"], t=batch["t"], size=batch["size"],
+                          symmetric=batch["symmetric"], crop_center=batch["crop_center"],
+                          crop_size=batch["crop_size"], box_wh=batch["box_wh"], K=batch["K"],
+                          points=batch["points"])
+    return lapose_loss(out, targets, cfg)
+
+
+@torch.no_grad()
+def evaluate_loss(model, batch: dict) -> dict[str, float]:
+    """Loss terms of ``batch`` in eval mode (no dropout, running BatchNorm statistics)."""
+    was = model.training
+    model.eval()
+    try:
+        terms = pose_losses(model, batch)
+    finally:
+        model.train(was)
+    return {k: float(v) for k, v in terms.items() if k in LOSS_TERMS}
+
+
+def scale_losses(net, batch: dict) -> dict[str, torch.Tensor]:
+    """L1 between the predicted diagonal and d·‖size/d‖ (metres)."""
+    pred = net(batch["scale_crop"], batch["scale_full"], batch["cat_index"], batch["box_wh"])
+    target = batch["d"] * batch["size_norm"].norm(dim=1)
+    err = (pred - target).abs()
+    return {"total": err.mean(), "abs_err_m": err.detach().mean(),
+            "rel_err": (err / target).detach().mean()}
+
+
+# ------------------------------------------------------------------------------------------
+# The loop
+# ------------------------------------------------------------------------------------------
+@dataclass
+class TrainResult:
+    """What a finished (or stopped) run reports."""
+
+    out: str
+    steps: int
+    epochs_done: int
+    seconds: float
+    samples_per_second: float
+    final: str | None
+    first_losses: dict = field(default_factory=dict)
+    last_losses: dict = field(default_factory=dict)
+
+
+class _Run:
+    """The shared epoch/step loop of both trainers."""
+
+    def __init__(self, config: TrainConfig, net: torch.nn.Module, sample: SampleConfig,
+                 loss_fn: Callable[[torch.nn.Module, dict], dict], terms: tuple[str, ...], kind: str) -> None:
+        self.config, self.net, self.loss_fn, self.terms, self.kind = config, net, loss_fn, terms, kind
+        if config.batch_size < 2:
+            raise ValueError(f"batch_size must be >= 2 (BatchNorm in the size head), got {config.batch_size}")
+        if config.epochs < 1:
+            raise ValueError(f"epochs must be >= 1, got {config.epochs}")
+        self.out = Path(config.out)
+        self.device = resolve_training_device(config.device)
+        self.sample_config = sample
+        self.dataset = NocsInstanceDataset(config.sources, sample, seed=config.seed)
+        spe = config.samples_per_epoch or len(self.dataset)
+        self.sampler = MixedSampler(self.dataset.source_lengths, [s.weight for s in config.sources], spe,
+                                    seed=config.seed)
+        self.instances_seen_by_epoch: list[int] = []
+        self.steps_per_epoch = max(spe // config.batch_size, 1)
+        self.total_steps = self.steps_per_epoch * config.epochs
+        if config.max_steps is not None:
+            self.total_steps = min(self.total_steps, int(config.max_steps))
+        self.params = [p for p in net.parameters() if p.requires_grad]
+        self.optimizer = build_optimizer(self.params, config.optim)
+
+    def loader(self, epoch: int):
+        from torch.utils.data import DataLoader
+
+        if self.config.refresh_sources and epoch > 0:
+            self.dataset = NocsInstanceDataset(self.config.sources, self.sample_config, seed=self.config.seed)
+            self.sampler = MixedSampler(self.dataset.source_lengths, [s.weight for s in self.config.sources],
+                                        self.sampler.samples_per_epoch, seed=self.config.seed)
+        self.instances_seen_by_epoch.append(len(self.dataset))
+        self.dataset.set_epoch(epoch)
+        self.sampler.set_epoch(epoch)
+        return DataLoader(self.dataset, batch_size=self.config.batch_size, sampler=list(self.sampler),
+                          num_workers=self.config.workers, collate_fn=collate, drop_last=True,
+                          persistent_workers=False, pin_memory=self.device.type == "cuda")
+
+    def state(self, epoch_done: int, step: int) -> dict:
+        return {"kind": self.kind, "epoch_done": epoch_done, "step": step,
+                "model": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+                "optimizer": self.optimizer.state_dict(), "train_config": json.dumps(self.config.to_dict()),
+                "torch_rng": torch.get_rng_state()}
+
+    def run(self, save_final: Callable[[], str]) -> TrainResult:
+        cfg = self.config
+        self.out.mkdir(parents=True, exist_ok=True)
+        last = self.out / "last.pt"
+        start_epoch, step = 0, 0
+        if cfg.resume:
+            if not last.exists():
+                raise FileNotFoundError(f"--resume: {last} does not exist (no finished epoch to resume from)")
+            state = torch.load(last, map_location="cpu", weights_only=False)
+            if state.get("kind") != self.kind:
+                raise ValueError(f"--resume: {last} is a {state.get('kind')!r} run, not {self.kind!r}")
+            self.net.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            torch.set_rng_state(state["torch_rng"])
+            start_epoch, step = int(state["epoch_done"]), int(state["step"])
+            logger.info("resuming %s after epoch %d (step %d)", self.out, start_epoch, step)
+        else:
+            torch.manual_seed(cfg.seed)
+            if last.exists():
+                raise FileExistsError(f"{self.out} already holds a run (last.pt); use --resume to continue it or "
+                                      "choose another --out")
+        (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        fields = ["step", "epoch", "lr", *self.terms, "samples_per_s"]
+        log = CsvLog(self.out / "log.csv", fields, keep_until_step=step if cfg.resume else None)
+        self.net.to(self.device).train()
+        first, latest = {}, {}
+        t0, seen = time.perf_counter(), 0
+        epoch, start_step = start_epoch, step
+        try:
+            for epoch in range(start_epoch, cfg.epochs):
+                if step >= self.total_steps:
+                    break
+                bar = self._bar(epoch)
+                tick = time.perf_counter()
+                for batch in self.loader(epoch):
+                    if step >= self.total_steps:
+                        break
+                    batch = to_device(batch, self.device)
+                    factor = lr_factor(step, self.total_steps, cfg.optim)
+                    for group in self.optimizer.param_groups:
+                        group["lr"] = cfg.optim.lr * factor
+                    terms = self.loss_fn(self.net, batch)
+                    loss = terms["total"]
+                    if not torch.isfinite(loss):
+                        raise FloatingPointError(f"non-finite loss at step {step}: {float(loss)}")
+                    self.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(self.params, cfg.optim.grad_clip)
+                    if cfg.optim.gradient_centralisation:
+                        centralise_gradients(self.params)
+                    self.optimizer.step()
+                    now = time.perf_counter()
+                    n = int(batch["cat_index"].shape[0])
+                    seen += n
+                    values = {k: float(v.detach()) for k, v in terms.items() if k in self.terms}
+                    if not first:
+                        first = dict(values)
+                    latest = values
+                    log.write({"step": step, "epoch": epoch, "lr": cfg.optim.lr * factor, **values,
+                               "samples_per_s": n / max(now - tick, 1e-9)})
+                    tick = now
+                    step += 1
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()}, refresh=False)
+                if bar is not None:
+                    bar.close()
+                atomic_torch_save(self.state(epoch + 1, step), last)
+                self._fit_budget(step, time.perf_counter() - t0, start_step)
+        finally:
+            log.close()
+        seconds = time.perf_counter() - t0
+        final = save_final()
+        return TrainResult(str(self.out), step, epoch + 1, seconds, seen / max(seconds, 1e-9), final, first, latest)
+
+    def _fit_budget(self, step: int, elapsed: float, start_step: int) -> None:
+        """Re-fit ``total_steps`` to the time budget while the learning rate is still flat."""
+        budget = self.config.time_budget_s
+        if budget is None or step <= start_step or step >= self.config.optim.anneal_start * self.total_steps:
+            return
+        per_step = elapsed / (step - start_step)
+        fitted = step + int(max(budget - elapsed, 0.0) / per_step)
+        cap = self.steps_per_epoch * self.config.epochs
+        if self.config.max_steps is not None:
+            cap = min(cap, int(self.config.max_steps))
+        new_total = max(min(fitted, cap), step + 1)
+        if new_total != self.total_steps:
+            logger.info("time budget: %.0f s used, %.1f s/step -> %d total steps", elapsed, per_step, new_total)
+            self.total_steps = new_total
+
+    def _bar(self, epoch: int):
+        if not self.config.progress:
+            return None
+        from tqdm import tqdm
+
+        return tqdm(total=min(self.steps_per_epoch, self.total_steps), desc=f"{self.kind} epoch {epoch + 1}/"
+                    f"{self.config.epochs}", unit="step", dynamic_ncols=True, leave=True)
+
+
+def build_training_model(config: TrainConfig):
+    """The network of ``config.preset`` (and ablation row), with local stream weights and ``--init``."""
+    from lapose.model.checkpoint import load_into
+    from lapose.model.config import ablation_config, preset
+    from lapose.model.network import build_model
+
+    model_cfg = ablation_config(config.ablation, config.preset) if config.ablation else preset(config.preset)
+    torch.manual_seed(config.seed)
+    model = build_model(model_cfg, dino_weights=config.dino_weights, conv_weights=config.conv_weights)
+    if config.init:
+        load_into(model, config.init)
+    return model
+
+
+def train(config: TrainConfig) -> TrainResult:
+    """Train the pose network; writes ``OUT/model.pt`` (see the module docstring)."""
+    from lapose.model.checkpoint import save_checkpoint
+
+    model = build_training_model(config)
+    sample = SampleConfig.for_model(model.config, train=True, augment=config.augment)
+    run = _Run(config, model, sample, pose_losses, LOSS_TERMS, "pose")
+
+    def final() -> str:
+        path = str(Path(config.out) / "model.pt")
+        save_checkpoint(path, model.cpu(), extra=_provenance(config, run))
+        return path
+
+    result = run.run(final)
+    _write_summary(config.out, result)
+    return result
+
+
+def train_scale(config: TrainConfig, image_size: int | None = None) -> TrainResult:
+    """Train the scale net of ``config.preset``; writes ``OUT/scale.pt`` (a scale-net checkpoint)."""
+    from lapose.model.checkpoint import load_scale_checkpoint, save_scale_checkpoint
+    from lapose.model.config import ScaleNetConfig, preset
+    from lapose.model.scale_net import ScaleNet
+
+    base = preset(config.preset).scale_net
+    net_cfg = base if image_size is None else dataclasses.replace(base, img_size=int(image_size))
+    torch.manual_seed(config.seed)
+    net = ScaleNet(ScaleNetConfig(**dataclasses.asdict(net_cfg)))
+    if config.init:
+        net.load_state_dict(load_scale_checkpoint(config.init).state_dict())
+    sample = SampleConfig(conv_size=None, dino_size=None, out_res=16, scale_size=net_cfg.img_size, train=True,
+                          augment=config.augment, n_points=8, scale_agnostic=True)
+    run = _Run(config, net, sample, scale_losses, ("total", "abs_err_m", "rel_err"), "scale")
+
+    def final() -> str:
+        path = str(Path(config.out) / "scale.pt")
+        save_scale_checkpoint(path, net.cpu(), extra=_provenance(config, run))
+        return path
+
+    result = run.run(final)
+    _write_summary(config.out, result)
+    return result
+
+
+def _provenance(config: TrainConfig, run: _Run) -> dict:
+    return {"train_config": config.to_dict(), "steps": run.total_steps, "instances": len(run.dataset),
+            "source_instances": run.dataset.source_lengths, "instances_by_epoch": run.instances_seen_by_epoch}
+
+
+def _write_summary(out: str, result: TrainResult) -> None:
+    summary = dataclasses.asdict(result)
+    path = Path(out) / "summary.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, path)
