@@ -124,6 +124,21 @@ def _list_images(folder: str | None) -> tuple[str, ...]:
     return images
 
 
+def _user_errors(function):
+    """Show the generator's user-facing errors as ``lapose: error: ...`` (exit 2), not as tracebacks."""
+    def wrapper(args) -> int:
+        from lapose.cli.main import CommandError
+        from pipeline.synth.generate import GeneratorError
+
+        try:
+            return function(args)
+        except GeneratorError as exc:
+            raise CommandError(str(exc)) from exc
+    wrapper.__doc__ = function.__doc__
+    return wrapper
+
+
+@_user_errors
 def run_generate(args) -> int:
     from lapose.categories import CATEGORIES, category
     from pipeline.synth.generate import GenerateConfig, generate
@@ -144,6 +159,7 @@ def run_generate(args) -> int:
     return 0
 
 
+@_user_errors
 def run_sequence(args) -> int:
     from pipeline.synth.scene import SceneConfig
     from pipeline.synth.sequence import SequenceConfig, render_sequence

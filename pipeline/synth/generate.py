@@ -45,6 +45,10 @@ STAGING_DIR = ".staging"
 log = logging.getLogger("lapose.synth")
 
 
+class GeneratorError(RuntimeError):
+    """A run cannot start or go on for a reason the user can fix (printed without a traceback)."""
+
+
 @dataclass(frozen=True)
 class GenerateConfig:
     """A dataset generation run.  ``out`` is the dataset root; ``images`` the split's total."""
@@ -161,7 +165,7 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
     records = []
     for index in indices:
         start = time.perf_counter()
-        spec = sample_scene(image_rng(config.seed, config.split, index), config.scene, library)
+        spec = draw_scene(config, library, index)
         renderer.build(spec)
         record = renderer.render_to_prefix(os.path.join(config.out, image_prefix(config.split, index)),
                                            cycles_seed=index)
@@ -172,6 +176,19 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
         _append_record(config.out, config.split, record)
         records.append(record)
     return records
+
+
+def draw_scene(config: GenerateConfig, library: ShapeLibrary, index: int, attempts: int = 8):
+    """Scene of image ``index``; a draw that cannot be framed is redrawn from a derived seed (deterministic)."""
+    for attempt in range(attempts):
+        rng = image_rng(config.seed, config.split, index) if attempt == 0 else np.random.default_rng(
+            np.random.SeedSequence([int(config.seed), SPLIT_CODES[config.split], int(index), attempt]))
+        try:
+            return sample_scene(rng, config.scene, library)
+        except RuntimeError:
+            continue
+    raise GeneratorError(f"image {index}: no scene could be framed in {attempts} draws; allow fewer objects "
+                         f"or another camera")
 
 
 def _quiet_worker_init() -> None:
@@ -203,7 +220,7 @@ def check_output_folder(out: str) -> None:
 
 def check_blender() -> None:
     if importlib.util.find_spec("bpy") is None:
-        raise RuntimeError("the data generator needs the 'bpy' module (pip install bpy==5.0.1, "
+        raise GeneratorError("the data generator needs the 'bpy' module (pip install bpy==5.0.1, "
                            "or `make venv`)")
 
 
@@ -234,6 +251,65 @@ def _remove_empty(folder: str) -> None:
         pass  # absent, or still holds a file of a concurrent run
 
 
+class RunLock:
+    """``<out>/.progress/<name>.lock`` holding the pid of the run writing that split.
+
+    A second live run on the same split is refused; a lock left by a killed run is taken over,
+    and the temporary files that run left behind are removed.
+    """
+
+    def __init__(self, out: str, name: str):
+        self.path = os.path.join(out, PROGRESS_DIR, f"{name}.lock")
+
+    def __enter__(self) -> "RunLock":
+        while True:
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                try:
+                    with open(self.path, encoding="utf-8") as handle:
+                        pid = int(handle.read().strip() or 0)
+                except (OSError, ValueError):
+                    pid = 0
+                if pid and pid != os.getpid() and _alive(pid):
+                    raise GeneratorError(f"another run (pid {pid}) is writing {self.path[:-5]}; "
+                                       f"wait for it or stop it first") from None
+                os.unlink(self.path)  # stale lock of a killed run
+                continue
+            with os.fdopen(fd, "w", encoding="utf-8") as handle:
+                handle.write(str(os.getpid()))
+            return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(folders: Iterable[str]) -> int:
+    """Delete ``.tmp-*`` files (half-written files of a killed run) below ``folders``; returns the count."""
+    removed = 0
+    for folder in folders:
+        for path in glob.glob(os.path.join(folder, "**", ".tmp-*"), recursive=True):
+            try:
+                os.unlink(path)
+                removed += 1
+            except OSError:
+                pass
+    return removed
+
+
 def _chunks(items: list[int], size: int) -> Iterable[list[int]]:
     for start in range(0, len(items), size):
         yield items[start:start + size]
@@ -250,7 +326,12 @@ def generate(config: GenerateConfig, on_progress: Callable[[dict], None] | None 
         find_user_meshes(config.meshes)  # fail early on a bad mesh folder
     os.makedirs(os.path.join(config.out, PROGRESS_DIR), exist_ok=True)
     _check_fingerprint(config)
+    with RunLock(config.out, config.split):
+        remove_stale_temporaries([os.path.join(config.out, config.split), os.path.join(config.out, STAGING_DIR)])
+        return _generate_locked(config, on_progress)
 
+
+def _generate_locked(config: GenerateConfig, on_progress: Callable[[dict], None] | None) -> dict:
     done = read_records(config.out, config.split)
     todo = [i for i in range(config.images) if i not in done]
     if config.limit is not None:

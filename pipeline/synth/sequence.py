@@ -23,8 +23,8 @@ import numpy as np
 from lapose.categories import category
 from lapose.formats import nocs_dataset as nd
 
-from .generate import (PROGRESS_DIR, STAGING_DIR, ShapeLibrary, _append_record, _progress, _remove_empty,
-                       check_blender, check_output_folder, read_records, run_workers)
+from .generate import (PROGRESS_DIR, STAGING_DIR, GeneratorError, RunLock, ShapeLibrary, _append_record, _progress, _remove_empty,
+                       check_blender, check_output_folder, read_records, remove_stale_temporaries, run_workers)
 from .render import RenderConfig
 from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, look_target, sample_scene
 
@@ -157,7 +157,10 @@ def render_sequence(config: SequenceConfig) -> dict:
     check_blender()
     check_output_folder(config.out)
     os.makedirs(os.path.join(config.out, PROGRESS_DIR), exist_ok=True)
-    spec, path = build_scene(config)  # fails early (before any worker starts) if no path exists
+    try:  # fails early, before any worker starts, if no scene or path can be framed
+        spec, path = build_scene(config)
+    except RuntimeError as exc:
+        raise GeneratorError(f"{exc}; try another --seed, fewer --objects or a smaller --sweep") from exc
     settings = {"seed": config.seed, "frames": config.frames, "path": config.path, "sweep_deg": config.sweep_deg,
                 "objects": config.objects, "split": config.split, "intrinsics": config.scene.intrinsics.to_dict(),
                 "categories": list(config.scene.categories),
@@ -171,6 +174,12 @@ def render_sequence(config: SequenceConfig) -> dict:
         nd.atomic_write_text(settings_path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
     nd.write_camera(config.out, config.scene.intrinsics)
 
+    with RunLock(config.out, RECORD_NAME):
+        remove_stale_temporaries([os.path.join(config.out, d) for d in ("frames", "nocs", STAGING_DIR)])
+        return _render_locked(config, spec, path)
+
+
+def _render_locked(config: SequenceConfig, spec: SceneSpec, path: list[np.ndarray]) -> dict:
     done = read_records(config.out, RECORD_NAME)
     todo = [f for f in range(config.frames) if f not in done]
     threads = config.threads_per_worker or max(1, (os.cpu_count() or 1) // config.workers)

@@ -175,3 +175,55 @@ def test_cli_rejects_bad_arguments_before_rendering(tmp_path, capsys):
     assert main(["data", "sequence", "--out", str(tmp_path / "s"), "--frames", "0"]) == 2
     assert main(["data", "prepare", "--data", str(tmp_path / "missing")]) == 2
     assert not (tmp_path / "d" / "train").exists() and not (tmp_path / "s" / "frames").exists()
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_without_duplicates_or_gaps(tmp_path):
+    """SIGKILL the whole `lapose data generate` process group mid-run, then rerun the same command."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from pipeline.synth.generate import PROGRESS_DIR, read_records
+
+    out = tmp_path / "killed"
+    command = [sys.executable, "-m", "lapose", "data", "generate", "--out", str(out), "--images", "6",
+               "--seed", "3", "--workers", "2", "--samples", "1", "--no-denoise", "--no-progress",
+               "--intrinsics", "150,148,80.3,59.6,160,120"]
+    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and process.poll() is None:
+        if (out / PROGRESS_DIR).exists() and 1 <= len(read_records(str(out), "train")) < 6:
+            break
+        time.sleep(0.05)
+    assert process.poll() is None, "the run finished before it could be killed"
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    before = set(read_records(str(out), "train"))
+    assert 1 <= len(before) < 6
+    result = subprocess.run(command, capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["images_completed"] == 6 and summary["rendered_now"] == 6 - len(before)
+    lines = [json.loads(line)["index"] for p in (out / PROGRESS_DIR).glob("train.*.jsonl")
+             for line in p.read_text().splitlines() if line.endswith("}")]
+    assert sorted(lines) == list(range(6))
+    for prefix in nd.dataset_prefixes(out, "train"):
+        image = nd.load_image(prefix)
+        assert image.label is not None and image.color.shape == (120, 160, 3)
+
+
+def test_a_second_live_run_on_the_same_split_is_refused(tmp_path):
+    from pipeline.synth.generate import GeneratorError, RunLock, generate, remove_stale_temporaries
+
+    out = tmp_path / "locked"
+    config = small_config(out, images=1)
+    os.makedirs(out / ".progress")
+    with RunLock(str(out), "train"):
+        (out / ".progress" / "train.lock").write_text("1")  # pid 1 is alive: another run
+        with pytest.raises(GeneratorError, match="another run"):
+            generate(config)
+    (out / "train" / "00000").mkdir(parents=True)
+    (out / "train" / "00000" / ".tmp-abc0000_color.png").write_bytes(b"half")
+    assert remove_stale_temporaries([str(out / "train")]) == 1
