@@ -14,6 +14,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lapose.cli.addon",
     "lapose.cli.run",
     "lapose.cli.metrics",
+    "lapose.cli.train",
+    "lapose.cli.eval",
     "lapose.cli.bench",
 )
 
