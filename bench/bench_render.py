@@ -16,8 +16,8 @@ It also writes a 4×4 contact sheet of the colour images.  ``--quality`` adds a 
 speed/quality table: the same scenes rendered in this process with several sample counts,
 PSNR against a high-sample reference (``--reference-samples``, denoised).
 
-    .venv/bin/python bench/bench_render.py --images 32 --workers 2 --out out/bench_render
-    .venv/bin/python bench/bench_render.py --images 16 --quality --out out/bench_render
+    .venv/bin/python bench/bench_render.py --images 32 --workers 2 --quality-preset balanced
+    .venv/bin/python bench/bench_render.py --images 16 --quality-preset fast --quality
 
 The machine load (1-minute load average) before and after is printed: on a shared machine
 the figures are lower bounds.
@@ -25,6 +25,7 @@ the figures are lower bounds.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -39,7 +40,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from lapose.formats import nocs_dataset as nd  # noqa: E402
 from pipeline.synth.generate import GenerateConfig, generate, image_prefix, image_rng, read_records  # noqa: E402
-from pipeline.synth.render import RenderConfig  # noqa: E402
+from pipeline.synth.render import render_preset  # noqa: E402
 from pipeline.synth.scene import SceneConfig  # noqa: E402
 
 
@@ -60,7 +61,8 @@ def throughput(args) -> dict:
     out = os.path.join(args.out, "dataset")
     if os.path.exists(out):
         shutil.rmtree(out)
-    render = RenderConfig(samples=args.samples, denoise=not args.no_denoise, denoiser_quality=args.denoiser_quality)
+    render = render_preset(args.quality_preset, samples=args.samples, denoise=not args.no_denoise,
+                           denoiser_quality=args.denoiser_quality)
     config = GenerateConfig(out=out, images=args.images, seed=args.seed, workers=args.workers,
                             threads_per_worker=args.threads, render=render, scene=SceneConfig(), progress=True)
     load_before = os.getloadavg()[0]
@@ -81,8 +83,8 @@ def throughput(args) -> dict:
     contact_sheet([nd.image_files(os.path.join(out, image_prefix("train", i)))["color"]
                    for i in range(min(16, args.images))], sheet)
     return {"images": args.images, "workers": args.workers, "threads_per_worker": args.threads or
-            max(1, (os.cpu_count() or 1) // args.workers), "samples": args.samples, "denoise": not args.no_denoise,
-            "denoiser_quality": args.denoiser_quality, "wall_s": round(wall, 2),
+            max(1, (os.cpu_count() or 1) // args.workers), "preset": args.quality_preset,
+            "render": {k: v for k, v in dataclasses.asdict(render).items() if k != "threads"}, "wall_s": round(wall, 2),
             "wall_img_per_s": round(args.images / wall, 3), "steady_img_per_s": round(steady, 3),
             "median_stage_s": {k: round(v, 3) for k, v in stages.items()}, "cpu_count": os.cpu_count(),
             "worker_cpu_s_per_image": round(cpu_seconds / args.images, 3),
@@ -98,29 +100,36 @@ def quality(args) -> list[dict]:
 
     import cv2
 
-    settings = [(1, True), (2, True), (4, True), (4, False), (16, False)]
+    settings = {"fast": render_preset("fast"), "balanced": render_preset("balanced"), "high": render_preset("high"),
+                "2spp_raw": render_preset("balanced", denoise=False), "16spp_raw": render_preset("high", samples=16,
+                                                                                              denoise=False)}
     staging = os.path.join(args.out, "quality")
     os.makedirs(staging, exist_ok=True)
     library = ShapeLibrary("train", 200)
-    rows = {s: {"psnr": [], "seconds": []} for s in settings}
+    rows = {name: {"psnr": [], "seconds": [], "cpu": []} for name in settings}
     for scene_index in range(args.quality_scenes):
         spec = sample_scene(image_rng(args.seed + 1000, "train", scene_index), SceneConfig(), library)
-        ref_renderer = Renderer(RenderConfig(samples=args.reference_samples, denoise=True, denoiser_quality="HIGH",
-                                             threads=0), staging)
+        ref_renderer = Renderer(render_preset("high", samples=args.reference_samples, max_bounces=4, threads=0),
+                                staging)
         ref_renderer.build(spec)
         ref_path = os.path.join(staging, f"ref_{scene_index}.png")
         ref_renderer.render_rgb(ref_path)
         reference = cv2.imread(ref_path).astype(np.float64)
-        for samples, denoise in settings:
-            renderer = Renderer(RenderConfig(samples=samples, denoise=denoise, threads=0), staging)
+        for name, render in settings.items():
+            renderer = Renderer(dataclasses.replace(render, threads=0), staging)
             renderer.build(spec)
-            path = os.path.join(staging, f"s{samples}_{'dn' if denoise else 'raw'}_{scene_index}.png")
+            path = os.path.join(staging, f"{name}_{scene_index}.png")
+            cpu = time.process_time()
             seconds = renderer.render_rgb(path)
+            rows[name]["cpu"].append(time.process_time() - cpu)
             mse = np.mean((cv2.imread(path).astype(np.float64) - reference) ** 2)
-            rows[(samples, denoise)]["psnr"].append(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
-            rows[(samples, denoise)]["seconds"].append(seconds)
-    return [{"samples": s, "denoise": d, "psnr_db_mean": round(float(np.mean(v["psnr"])), 2),
-             "rgb_render_s_median": round(float(np.median(v["seconds"])), 3)} for (s, d), v in rows.items()]
+            rows[name]["psnr"].append(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+            rows[name]["seconds"].append(seconds)
+    return [{"setting": name, "render": {k: getattr(settings[name], k) for k in ("samples", "denoise",
+                                                                              "denoiser_quality", "max_bounces")},
+             "psnr_db_mean": round(float(np.mean(v["psnr"])), 2),
+             "rgb_cpu_s_median": round(float(np.median(v["cpu"])), 3),
+             "rgb_wall_s_median": round(float(np.median(v["seconds"])), 3)} for name, v in rows.items()]
 
 
 def main() -> int:
@@ -128,9 +137,10 @@ def main() -> int:
     parser.add_argument("--images", type=int, default=32)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=0, help="Cycles threads per worker (0: cores / workers)")
-    parser.add_argument("--samples", type=int, default=2)
+    parser.add_argument("--quality-preset", default="balanced", choices=("fast", "balanced", "high"))
+    parser.add_argument("--samples", type=int, default=None, help="overrides the preset")
     parser.add_argument("--no-denoise", action="store_true")
-    parser.add_argument("--denoiser-quality", default="BALANCED", choices=("HIGH", "BALANCED", "FAST"))
+    parser.add_argument("--denoiser-quality", default=None, choices=("HIGH", "BALANCED", "FAST"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="out/bench_render")
     parser.add_argument("--quality", action="store_true", help="also measure PSNR against a reference render")

@@ -38,10 +38,13 @@ def parse_intrinsics(text: str):
 def _add_render_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intrinsics", default="real275",
                         help="real275 (default), camera25, 'fx,fy,cx,cy,width,height' or a camera.json")
-    parser.add_argument("--samples", type=int, default=None,
-                        help="Cycles samples per pixel of the colour image (default 2; denoised)")
+    parser.add_argument("--quality", choices=("fast", "balanced", "high"), default="balanced",
+                        help="colour render preset: fast = 1 sample, 1 bounce, fast denoiser; balanced (default) "
+                             "= 2 samples, 3 bounces; high = 8 samples (data images are exact in every preset)")
+    parser.add_argument("--samples", type=int, default=None, help="Cycles samples per pixel (overrides --quality)")
     parser.add_argument("--no-denoise", action="store_true", help="turn OpenImageDenoise off")
-    parser.add_argument("--denoiser-quality", choices=("HIGH", "BALANCED", "FAST"), default="BALANCED")
+    parser.add_argument("--denoiser-quality", choices=("HIGH", "BALANCED", "FAST"), default=None,
+                        help="OpenImageDenoise quality (overrides --quality)")
     parser.add_argument("--png-compression", type=int, default=1, metavar="LEVEL",
                         help="PNG compression level 0-9 of the colour images (9: smallest, slowest); default 1")
     parser.add_argument("--workers", type=int, default=2, help="worker processes, each with its own Blender")
@@ -103,13 +106,13 @@ def _object_range(text: str) -> tuple[int, int]:
 
 
 def _render_config(args):
-    from pipeline.synth.render import RenderConfig
+    from pipeline.synth.render import render_preset
 
     if not 0 <= args.png_compression <= 9:
         raise ValueError(f"--png-compression must be 0..9, got {args.png_compression}")
-    return RenderConfig(samples=2 if args.samples is None else args.samples, denoise=not args.no_denoise,
-                        denoiser_quality=args.denoiser_quality, color_png_level=args.png_compression,
-                        data_png_level=max(3, args.png_compression))
+    return render_preset(args.quality, samples=args.samples, denoise=not args.no_denoise,
+                         denoiser_quality=args.denoiser_quality, color_png_level=args.png_compression,
+                         data_png_level=max(3, args.png_compression))
 
 
 def _list_images(folder: str | None) -> tuple[str, ...]:

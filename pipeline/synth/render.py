@@ -68,6 +68,23 @@ class RenderConfig:
                 raise ValueError(f"{name} must be in 0..9, got {getattr(self, name)}")
 
 
+#: Named speed/quality trade-offs of the colour render (``lapose data generate --quality``);
+#: docs/benchmarks.md has their measured cost and PSNR.
+RENDER_PRESETS: dict[str, dict] = {
+    "fast": {"samples": 1, "denoiser_quality": "FAST", "max_bounces": 1},
+    "balanced": {"samples": 2, "denoiser_quality": "BALANCED", "max_bounces": 3},
+    "high": {"samples": 8, "denoiser_quality": "HIGH", "max_bounces": 4},
+}
+
+
+def render_preset(name: str, **overrides) -> "RenderConfig":
+    """A :class:`RenderConfig` from a preset name, with explicit overrides (None values ignored)."""
+    if name not in RENDER_PRESETS:
+        raise ValueError(f"unknown render quality {name!r}: expected one of {', '.join(RENDER_PRESETS)}")
+    values = {**RENDER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+    return RenderConfig(**values)
+
+
 @dataclass
 class RenderedImage:
     """What one render produced, in memory (all arrays full resolution)."""
