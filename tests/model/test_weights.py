@@ -86,3 +86,28 @@ def test_weights_file_errors(tmp_path):
         build_model("tiny", dino_weights=tmp_path / "empty.pth", announce=False)
     with pytest.raises(ValueError, match="no DINO stream"):
         build_model(PRESETS["tiny"].replace(streams="conv"), dino_weights=tmp_path / "empty.pth", announce=False)
+
+
+def test_official_dinov2_vits14_layout_fits_the_paper_preset(tmp_path):
+    """A file with the key names and shapes of ``dinov2_vits14_pretrain.pth`` (written here from
+    the published layout, not from our model) loads into the paper preset's DINO stream."""
+    dim, hidden = 384, 1536
+    state = {"cls_token": torch.zeros(1, 1, dim), "pos_embed": torch.randn(1, 1 + 37 * 37, dim),
+             "mask_token": torch.zeros(1, dim), "patch_embed.proj.weight": torch.zeros(dim, 3, 14, 14),
+             "patch_embed.proj.bias": torch.zeros(dim), "norm.weight": torch.ones(dim), "norm.bias": torch.zeros(dim)}
+    for i in range(12):
+        p = f"blocks.{i}."
+        state.update({p + "norm1.weight": torch.ones(dim), p + "norm1.bias": torch.zeros(dim),
+                      p + "attn.qkv.weight": torch.full((3 * dim, dim), float(i)), p + "attn.qkv.bias": torch.zeros(3 * dim),
+                      p + "attn.proj.weight": torch.zeros(dim, dim), p + "attn.proj.bias": torch.zeros(dim),
+                      p + "ls1.gamma": torch.ones(dim), p + "norm2.weight": torch.ones(dim),
+                      p + "norm2.bias": torch.zeros(dim), p + "mlp.fc1.weight": torch.zeros(hidden, dim),
+                      p + "mlp.fc1.bias": torch.zeros(hidden), p + "mlp.fc2.weight": torch.zeros(dim, hidden),
+                      p + "mlp.fc2.bias": torch.zeros(dim), p + "ls2.gamma": torch.ones(dim)})
+    torch.save(state, tmp_path / "dinov2_vits14_pretrain.pth")
+    stream = DinoStream(PRESETS["paper"].dino)
+    stream.load_weights(tmp_path / "dinov2_vits14_pretrain.pth")
+    own = stream.vit.state_dict()
+    assert own["pos_embed"].shape == (1, 1 + 32 * 32, dim)
+    assert float(own["blocks.11.attn.qkv.weight"][0, 0]) == 11.0
+    assert stream.frozen
