@@ -4,7 +4,6 @@ import pytest
 import torch
 
 from lapose.losses import PoseTargets
-from lapose.model.decoding import encode_pose  # noqa: F401  (re-exported for tests)
 
 
 def toy_targets(model, batch: int, seed: int = 0) -> PoseTargets:
