@@ -40,7 +40,7 @@ TABLE_SIZE_M = 8.0
 class RenderConfig:
     """Render quality and performance knobs."""
 
-    samples: int = 4
+    samples: int = 2  # the "balanced" preset
     denoise: bool = True
     #: OpenImageDenoise quality: 'HIGH', 'BALANCED' or 'FAST'.
     denoiser_quality: str = "BALANCED"
