@@ -130,22 +130,26 @@ class PoseEstimator:
         return self.model.config
 
     # -- preparation ----------------------------------------------------------------------
-    def _prepare(self, rgb: np.ndarray, intr: Intrinsics, det: Detection, frame_index: int, det_index: int) -> dict:
-        cfg = self.model.config
+    @staticmethod
+    def _check_detection(rgb: np.ndarray, det: Detection, frame_index: int, det_index: int):
+        """(category, crop) of one detection, or ``ValueError`` naming the frame and detection."""
         h, w = rgb.shape[:2]
         where = f"frame {frame_index}, detection {det_index}"
         try:
             cat = category(int(det.class_id))
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{where}: {exc}") from None
-        mask = np.asarray(det.mask)
-        if mask.shape != (h, w):
-            raise ValueError(f"{where}: mask must have the frame's shape ({h}, {w}), got {mask.shape}")
+        if np.shape(det.mask) != (h, w):
+            raise ValueError(f"{where}: mask must have the frame's shape ({h}, {w}), got {np.shape(det.mask)}")
         try:
             crop = inference_crop(det.bbox, w, h)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
-        item = instance_inputs(rgb, mask, crop, cfg.out_res, cfg.conv.img_size if cfg.uses_conv else None,
+        return cat, crop
+
+    def _prepare(self, rgb: np.ndarray, intr: Intrinsics, det: Detection, cat, crop, frame_index: int) -> dict:
+        cfg = self.model.config
+        item = instance_inputs(rgb, det.mask, crop, cfg.out_res, cfg.conv.img_size if cfg.uses_conv else None,
                                cfg.dino.img_size if cfg.uses_dino else None,
                                self.scale_net.cfg.img_size if self.scale_net is not None else None)
         item["cat_index"] = cat.index
@@ -173,23 +177,20 @@ class PoseEstimator:
     def predict(self, frames: Sequence[tuple[np.ndarray, Intrinsics, list[Detection]]]) -> list[list[PoseResult]]:
         """Poses of every detection of every frame, in the same nesting and order."""
         checked = [self._check_frame(i, f) for i, f in enumerate(frames)]
-        items, owners = [], []
-        for fi, (rgb, intr, dets) in enumerate(checked):
-            for di, det in enumerate(dets):
-                items.append(self._prepare(rgb, intr, det, fi, di))
-                owners.append(fi)
+        # Validate every detection first (cheap), then crop batch by batch to bound memory.
+        jobs = [(fi, det, *self._check_detection(rgb, det, fi, di))
+                for fi, (rgb, _, dets) in enumerate(checked) for di, det in enumerate(dets)]
         full_cache: dict[int, np.ndarray] = {}
         results: list[PoseResult] = []
-        for start in range(0, len(items), self.batch_size):
-            chunk = items[start:start + self.batch_size]
+        for start in range(0, len(jobs), self.batch_size):
+            chunk = [self._prepare(checked[fi][0], checked[fi][1], det, cat, crop, fi)
+                     for fi, det, cat, crop in jobs[start:start + self.batch_size]]
             if self.scale_net is not None:
                 s = self.scale_net.cfg.img_size
-                for it in chunk:
-                    fi = it["frame"]
-                    if fi not in full_cache:
-                        full_cache[fi] = normalise_rgb(cv2.resize(checked[fi][0], (s, s),
-                                                                   interpolation=cv2.INTER_LINEAR))
+                for fi in {it["frame"] for it in chunk} - set(full_cache):
+                    full_cache[fi] = normalise_rgb(cv2.resize(checked[fi][0], (s, s), interpolation=cv2.INTER_LINEAR))
             results.extend(self._run(chunk, full_cache))
+        owners = [fi for fi, *_ in jobs]
         out: list[list[PoseResult]] = [[] for _ in checked]
         for fi, res in zip(owners, results):
             out[fi].append(res)
