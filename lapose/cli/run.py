@@ -3,9 +3,15 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
-SAMPLE_HELP = "e.g. `lapose run examples/sample_sequence --out out/sample_run`"
+from pathlib import Path
+
+SAMPLE_SEQUENCE = Path(__file__).resolve().parents[2] / "examples" / "sample_sequence"
+SAMPLE_OUT = "out/sample_run"
+SAMPLE_HELP = (f"With no INPUT it runs on the bundled sample sequence and writes to {SAMPLE_OUT}/ "
+               "(poses, overlay video, AR-preview .blend).")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -13,8 +19,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "run", help="estimate the 9DoF pose of every object in every frame of a sequence",
         description="Headless batch pipeline: frames (folder, video or glob) in; poses.jsonl, BOP/NOCS exports, "
                     "overlays and a run manifest out, all under --out. " + SAMPLE_HELP)
-    p.add_argument("input", help="folder of frames (PNG/JPEG/EXR/TIFF), a video file, or a quoted glob")
-    p.add_argument("--out", required=True, help="output folder (everything is written under it)")
+    p.add_argument("input", nargs="?", default=None,
+                   help="folder of frames (PNG/JPEG/EXR/TIFF), a video file, or a quoted glob "
+                        "(default: the bundled sample sequence)")
+    p.add_argument("--out", help=f"output folder, everything is written under it (default for the sample: {SAMPLE_OUT})")
     p.add_argument("--ckpt", help="LaPose checkpoint (default: the bundled models/ default)")
     p.add_argument("--scale-ckpt", help="separate scale-net checkpoint, if the pose checkpoint has none")
     cam = p.add_argument_group("camera (one of; default: camera.json or scene_camera.json beside the frames)")
@@ -41,6 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     out.add_argument("--heatmap", action="store_true", help="also write σ² heat-map overlays (heatmaps/)")
     out.add_argument("--fps", type=float, help="overlay video frame rate (default: the video's, or 10)")
     out.add_argument("--bop-scene-id", type=int, default=0, help="scene_id column of the BOP CSV")
+    out.add_argument("--blend", action="store_true",
+                     help="also save OUT/scene.blend, the Blender add-on's AR-preview scene (needs bpy; "
+                          "on by default for the bundled sample)")
     st = p.add_argument_group("run control")
     st.add_argument("--resume", action="store_true", help="finish an interrupted run (redoes unfinished and failed frames)")
     st.add_argument("--overwrite", action="store_true", help="delete this run's previous outputs in --out and start afresh")
@@ -104,10 +115,42 @@ def run_command(args: argparse.Namespace) -> int:
     from pipeline.run.runner import run_pipeline
 
     _setup_logging()
+    sample = args.input is None
+    if sample:
+        if not SAMPLE_SEQUENCE.is_dir():
+            raise ValueError(f"no INPUT given and the bundled sample {SAMPLE_SEQUENCE} is missing")
+        args.input = str(SAMPLE_SEQUENCE)
+        args.out = args.out or SAMPLE_OUT
+        args.blend = True
+        if os.path.exists(os.path.join(args.out, "manifest.json")) and not (args.resume or args.overwrite):
+            args.overwrite = True  # the demo command can be repeated; it only ever replaces its own outputs
+    if not args.out:
+        raise ValueError("--out is required (the folder that receives every output)")
     cfg = config_from_args(args)
     summary = run_pipeline(cfg)
+    if args.blend and summary.done:
+        blend = write_blend(cfg.out)
+        if blend:
+            summary_line = f"  AR-preview scene: {blend}"
+            print(summary.text() + "\n" + summary_line)
+            return 1 if summary.failed else 0
     print(summary.text())
     return 1 if summary.failed else 0
+
+
+def write_blend(out: str) -> str | None:
+    """Save OUT/scene.blend with the add-on's AR-preview scene; a missing bpy is reported, not fatal."""
+    log = logging.getLogger("lapose.run")
+    try:
+        import bpy  # noqa: F401 - probe only
+    except ImportError:
+        log.warning("bpy is not installed: skipping OUT/scene.blend (pip install bpy, or `lapose addon scene`)")
+        return None
+    from lapose.cli.addon import write_preview_scene
+
+    target = os.path.join(out, "scene.blend")
+    write_preview_scene(os.path.join(out, "poses.jsonl"), target)
+    return target
 
 
 def train_detector_command(args: argparse.Namespace) -> int:

@@ -24,15 +24,18 @@ class DetectorConfig:
     """
 
     backbone: str = "mobilenet_v3_large"
-    fpn_channels: int = 96
+    fpn_channels: int = 64
     returned_stages: int = 3
-    min_size: int = 320
+    min_size: int = 256
     max_size: int = 640
-    box_head: int = 512
-    mask_layers: tuple[int, ...] = (96, 96, 96, 96)
+    box_head: int = 256
+    mask_layers: tuple[int, ...] = (64, 64)
     anchor_sizes: tuple[tuple[int, ...], ...] = ((16, 24), (32, 48), (64, 96), (128, 192))
     num_classes: int = NUM_CATEGORIES + 1  # background + six categories
     box_detections_per_img: int = 40
+    #: RoIs sampled per training image for the box/mask heads (torchvision's 512 makes the mask head
+    #: dominate the cost on a CPU; scenes here hold < 10 objects).
+    box_batch_size_per_image: int = 128
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -95,5 +98,6 @@ def build_maskrcnn(cfg: DetectorConfig | None = None):
         box_head=box_head, box_predictor=FastRCNNPredictor(cfg.box_head, cfg.num_classes),
         mask_head=mask_head, mask_predictor=MaskRCNNPredictor(cfg.mask_layers[-1], cfg.mask_layers[-1],
                                                               cfg.num_classes),
-        box_detections_per_img=cfg.box_detections_per_img,
+        box_detections_per_img=cfg.box_detections_per_img, box_batch_size_per_image=cfg.box_batch_size_per_image,
+        rpn_pre_nms_top_n_train=1000, rpn_post_nms_top_n_train=500,
         rpn_pre_nms_top_n_test=500, rpn_post_nms_top_n_test=300)

@@ -153,10 +153,18 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
     total = cfg.epochs * max(1, len(loader))
-    warmup = min(200, total // 10 + 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: (s + 1) / warmup if s < warmup else 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, total - warmup))))
+    warmup = min(100, total // 10 + 1)
     start = time.perf_counter()
+
+    def lr_at(step: int) -> float:
+        """Linear warm-up, then cosine decay over the run — measured in steps or, with
+        --max-minutes, in wall time, whichever is further along (so a time-capped run still ends cool)."""
+        if step < warmup:
+            return cfg.lr * (step + 1) / warmup
+        frac = (step - warmup) / max(1, total - warmup)
+        if cfg.max_minutes is not None:
+            frac = max(frac, (time.perf_counter() - start) / (60.0 * cfg.max_minutes))
+        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
     step = 0
     log_lines = []
     stop = False
@@ -165,6 +173,8 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
         for images, targets in loader:
             images = [im.to(cfg.device) for im in images]
             targets = [{k: v.to(cfg.device) for k, v in t.items()} for t in targets]
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step)
             losses = model(images, targets)
             loss = sum(losses.values())
             if not torch.isfinite(loss):
@@ -173,14 +183,13 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 10.0)
             opt.step()
-            sched.step()
             step += 1
             if step % 20 == 0 or step == 1:
-                entry = {"step": step, "epoch": epoch, "loss": float(loss), "lr": opt.param_groups[0]["lr"],
+                entry = {"step": step, "epoch": epoch, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"],
                          **{k: round(float(v), 4) for k, v in losses.items()},
                          "minutes": (time.perf_counter() - start) / 60}
                 log_lines.append(json.dumps(entry))
-                LOG.info("step %d epoch %d loss %.3f", step, epoch, float(loss))
+                LOG.info("step %d epoch %d loss %.3f", step, epoch, float(loss.detach()))
             if cfg.max_minutes is not None and time.perf_counter() - start > 60 * cfg.max_minutes:
                 stop = True
                 break

@@ -29,11 +29,17 @@ MANIFEST_VERSION = 1
 
 #: Everything the pipeline writes under OUT (removed by --overwrite, nothing else is).
 OWNED_PATHS: tuple[str, ...] = ("manifest.json", "poses.jsonl", "summary.json", "cache", "overlays",
-                                "heatmaps", "overlay.mp4", "exports", "detections.json")
+                                "heatmaps", "overlay.mp4", "exports", "scene.blend", "scene.blend1")
 
 
 class RunStateError(ValueError):
     """OUT holds something that conflicts with the requested run (message says what to do)."""
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -42,6 +48,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; outputs get the usual permissions
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

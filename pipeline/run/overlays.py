@@ -119,6 +119,9 @@ def write_video(path: str | os.PathLike, image_paths: list[str | os.PathLike], f
     h, w = first.shape[:2]
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
+    from .manifest import _umask
+
+    os.chmod(tmp, 0o666 & ~_umask())
     writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
     try:
         if not writer.isOpened():

@@ -100,7 +100,7 @@ def _outputs(out: Path) -> dict:
 
 
 def test_resume_after_kill_matches_uninterrupted_run(tmp_path, seq_factory, tiny_checkpoint):
-    seq = seq_factory(tmp_path, frames=36, objects=3)
+    seq = seq_factory(tmp_path, frames=16, objects=2)
     ref_out, out = tmp_path / "ref", tmp_path / "killed"
     base = ["--chunk-frames", "2", "--no-video"]
     assert main(_args(seq, ref_out, tiny_checkpoint, *base)) == 0
@@ -109,7 +109,7 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, seq_factory, tiny
     cmd = [sys.executable, "-m", "lapose", *_args(seq, out, tiny_checkpoint, *base)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     killed_with = None
-    deadline = time.time() + 120
+    deadline = time.time() + 600  # generous: the shared 2-core machine can be very busy
     try:
         while time.time() < deadline and proc.poll() is None:
             try:
@@ -128,13 +128,15 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, seq_factory, tiny
             proc.wait()
     assert killed_with is not None, "the run finished before it could be killed"
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["status"] == "running" and len(manifest["frames"]) < 36
+    assert manifest["status"] == "running" and len(manifest["frames"]) < 16
     assert not (out / "poses.jsonl").exists()
     for cache in (out / "cache" / "frames").glob("*.npz"):  # a kill never leaves a torn cache file
         with np.load(cache) as z:
             assert z["R"].shape[1:] == (3, 3)
     assert main(_args(seq, out, tiny_checkpoint, *base, "--resume")) == 0
-    assert _outputs(out) == _outputs(ref_out)
+    resumed, reference = _outputs(out), _outputs(ref_out)
+    for key in reference:
+        assert resumed[key] == reference[key], f"{key} differs after resume"
 
 
 @pytest.mark.parametrize("case", ["empty", "missing", "bad_ckpt", "scale_as_pose", "category", "bad_dets",

@@ -1,0 +1,41 @@
+"""The bundled sample with the bundled default model: poses agree with the sequence's ground truth.
+
+Tolerances come from the measured accuracy of the default model on this sample (docs/benchmarks.md,
+"Pipeline"); a random model misses them by far (median rotation error ≈ 80°, t_norm error ≈ 0.7 d),
+so this test fails if the checkpoint were untrained.  Skipped when the sample or the default model
+is not in the checkout.
+"""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lapose.cli.main import main
+from lapose.formats.poses import read_poses
+from pipeline.run.accuracy import pose_errors, summarise
+from pipeline.run.inputs import list_frames
+from pipeline.run.runner import DEFAULT_POSE_CHECKPOINTS
+
+SAMPLE = Path(__file__).resolve().parents[3] / "examples" / "sample_sequence"
+DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
+
+#: Measured on the sample with the default model (see docs/benchmarks.md) plus margin.
+MAX_MEDIAN_ROT_DEG = 30.0
+MAX_MEDIAN_T_NORM = 0.30
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SAMPLE.is_dir() or DEFAULT is None, reason="bundled sample or default model missing")
+def test_sample_poses_agree_with_ground_truth(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(SAMPLE), "--out", str(out), "--gt-masks", "--no-overlays", "--progress", "none"]) == 0
+    capsys.readouterr()
+    frames = read_poses(out / "poses.jsonl")
+    assert len(frames) == len(list_frames(SAMPLE))
+    stats = summarise(pose_errors(frames, list_frames(SAMPLE)))
+    (tmp_path / "stats.json").write_text(json.dumps(stats))
+    assert stats["instances"] == stats["predicted"] > 0
+    assert stats["median_rot_deg"] <= MAX_MEDIAN_ROT_DEG, stats
+    assert stats["median_t_norm"] <= MAX_MEDIAN_T_NORM, stats
+    assert np.isfinite(stats["median_t_cm"])
