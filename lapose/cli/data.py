@@ -35,12 +35,13 @@ def parse_intrinsics(text: str):
                      f"or a camera.json file")
 
 
-def _add_render_options(parser: argparse.ArgumentParser) -> None:
+def _add_render_options(parser: argparse.ArgumentParser, default_quality: str) -> None:
     parser.add_argument("--intrinsics", default="real275",
                         help="real275 (default), camera25, 'fx,fy,cx,cy,width,height' or a camera.json")
-    parser.add_argument("--quality", choices=("fast", "balanced", "high"), default="balanced",
-                        help="colour render preset: fast = 1 sample, 1 bounce, fast denoiser; balanced (default) "
-                             "= 2 samples, 3 bounces; high = 8 samples (data images are exact in every preset)")
+    parser.add_argument("--quality", choices=("fast", "balanced", "high"), default=default_quality,
+                        help=f"colour render preset (default {default_quality}): fast = 1 sample, 1 bounce, fast "
+                             "denoiser; balanced = 2 samples, 3 bounces; high = 8 samples, 4 bounces (coord, mask, "
+                             "depth and labels are exact in every preset)")
     parser.add_argument("--samples", type=int, default=None, help="Cycles samples per pixel (overrides --quality)")
     parser.add_argument("--no-denoise", action="store_true", help="turn OpenImageDenoise off")
     parser.add_argument("--denoiser-quality", choices=("HIGH", "BALANCED", "FAST"), default=None,
@@ -68,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     gen.add_argument("--meshes", default=None, help="folder of user meshes: <folder>/<category>/*.obj|glb|ply")
     gen.add_argument("--backgrounds", default=None, help="folder of images used as table textures")
     gen.add_argument("--limit", type=int, default=None, help="render at most this many new images, then stop")
-    _add_render_options(gen)
+    _add_render_options(gen, "fast")
     gen.set_defaults(func=run_generate)
 
     seq = sub.add_parser("sequence", help="render a static scene along a smooth camera path")
@@ -81,7 +82,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     seq.add_argument("--categories", default=None,
                      help="comma-separated categories to draw from (default: all six; different ones first)")
     seq.add_argument("--split", choices=("train", "test"), default="test", help="shape pool to draw from")
-    _add_render_options(seq)
+    _add_render_options(seq, "balanced")
     seq.set_defaults(func=run_sequence)
 
     prep = sub.add_parser("prepare", help="build _label.pkl files from color/coord/depth/mask/meta (Umeyama)")
