@@ -1,5 +1,4 @@
 """The predicted variance learns what the paper says: high where the NOCS targets are unreliable."""
-import pytest
 import torch
 
 from lapose.losses import gaussian_nocs_loss, laplace_nocs_loss
