@@ -408,14 +408,17 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
                            str(getattr(estimator, "version", __version__)))
     reader = FrameReader()
     t_infer = time.perf_counter()
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     try:
-        for k, refs in todo:
-            if should_stop is not None and should_stop(k):
-                raise KeyboardInterrupt
-            n_obj = _process_chunk(prep, refs, reader, estimator, detector, manifest, out, stage)
-            summary.processed_objects += n_obj
-            manifest.save()
-            progress.update(len(refs), n_obj)
+        with logging_redirect_tqdm(loggers=[logging.getLogger("lapose")]):  # warnings do not break the bar
+            for k, refs in todo:
+                if should_stop is not None and should_stop(k):
+                    raise KeyboardInterrupt
+                n_obj = _process_chunk(prep, refs, reader, estimator, detector, manifest, out, stage)
+                summary.processed_objects += n_obj
+                manifest.save()
+                progress.update(len(refs), n_obj)
     finally:
         reader.close()
         progress.close()

@@ -179,3 +179,37 @@ def test_bad_input_fails_before_work(tmp_path, sequence, tiny_checkpoint, case, 
     err = capsys.readouterr().err
     assert err.startswith("lapose: error:") and expected in err
     assert not out.exists()
+
+
+def test_video_input_and_results_list(tmp_path, sequence, tiny_checkpoint, capsys):
+    import cv2
+
+    from pipeline.run.detections import rle_encode
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (160, 120))
+    for i in range(6):
+        writer.write(cv2.imread(str(sequence["frames"] / f"frame_{i}.png")))
+    writer.release()
+    results = [{"image_id": i, "category_id": 6, "score": 0.8, "segmentation": rle_encode(masks[1])}
+               for i, masks in enumerate(sequence["masks"])]
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    out = tmp_path / "out"
+    rc = main(["run", str(video), "--out", str(out), "--ckpt", tiny_checkpoint, "--camera",
+               str(sequence["frames"] / "camera.json"), "--detections", str(tmp_path / "results.json"),
+               "--progress", "none", "--no-overlays"])
+    assert rc == 0 and "6/6 frames done, 6 objects in 1 tracks" in capsys.readouterr().out
+    frames = read_poses(out / "poses.jsonl")
+    assert [f.video_frame for f in frames] == list(range(6)) and frames[0].image_path(out / "poses.jsonl") == video
+
+
+@pytest.mark.blender
+@pytest.mark.slow
+def test_blend_scene_is_written_inside_out(tmp_path, sequence, tiny_checkpoint, capsys):
+    pytest.importorskip("bpy")
+    before = _files(tmp_path)
+    out = tmp_path / "out"
+    assert main(_args(sequence, out, tiny_checkpoint, "--no-overlays", "--blend")) == 0
+    assert "AR-preview scene" in capsys.readouterr().out
+    assert (out / "scene.blend").stat().st_size > 0
+    assert {f for f in _files(tmp_path) if not f.startswith("out/")} == before
