@@ -151,3 +151,13 @@ def test_conv_size_must_fit_the_maps():
     tiny = PRESETS["tiny"]
     with pytest.raises(ValueError, match="conv.img_size/32"):
         tiny.replace(conv=tiny.conv.__class__(arch="convnext_atto", img_size=80))
+
+
+def test_variance_learned_but_not_fed_to_the_pnp(targets_for):
+    cfg = PRESETS["tiny"].replace(variance_to_pnp=False)
+    model = build_model(cfg, announce=False).train()
+    assert model.pnp_net.features[0].in_channels == 8
+    out = model(**model.example_inputs(4))
+    assert "log_var_conv" in out and "log_var_dino" in out
+    lapose_loss(out, targets_for(model, 4), cfg)["total"].backward()
+    assert model.variance_head.conv4.weight.grad.abs().sum() > 0
