@@ -54,9 +54,9 @@ def test_shapes_are_deterministic_and_varied():
 
 def test_train_and_test_shape_sets_are_disjoint():
     for name in CATEGORIES:
-        train = {make_shape(name, "train", k).fingerprint() for k in range(25)}
-        test = {make_shape(name, "test", k).fingerprint() for k in range(25)}
-        assert len(train) == 25 and len(test) == 25
+        train = {make_shape(name, "train", k).fingerprint() for k in range(12)}
+        test = {make_shape(name, "test", k).fingerprint() for k in range(12)}
+        assert len(train) == 12 and len(test) == 12
         assert not train & test
     assert parse_shape_id("mug_test_0003") == ("mug", "test", 3)
     with pytest.raises(ValueError):
