@@ -57,6 +57,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     st.add_argument("--overwrite", action="store_true", help="delete this run's previous outputs in --out and start afresh")
     st.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0 (default cpu)")
     st.add_argument("--batch-size", type=int, default=16, help="objects per model forward pass")
+    st.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy shared machine)")
     st.add_argument("--chunk-frames", type=int, default=8, help="frames batched together per model call")
     st.add_argument("--progress", choices=("auto", "bar", "log", "none"), default="auto",
                     help="progress display (auto: a bar on a terminal, log lines otherwise)")
@@ -77,6 +79,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--device", default="cpu")
     t.add_argument("--workers", type=int, default=0, help="data loader worker processes")
+    t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.set_defaults(func=train_detector_command)
 
 
@@ -111,10 +114,20 @@ def config_from_args(args: argparse.Namespace):
         overwrite=args.overwrite, progress=args.progress)
 
 
+def _set_threads(threads: int | None) -> None:
+    if threads is not None:
+        if threads < 1:
+            raise ValueError(f"--threads must be at least 1, got {threads}")
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 def run_command(args: argparse.Namespace) -> int:
     from pipeline.run.runner import run_pipeline
 
     _setup_logging()
+    _set_threads(args.threads)
     sample = args.input is None
     if sample:
         if not SAMPLE_SEQUENCE.is_dir():
@@ -157,6 +170,7 @@ def train_detector_command(args: argparse.Namespace) -> int:
     from pipeline.detector.train import TrainConfig, train_detector
 
     _setup_logging()
+    _set_threads(args.threads)
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       image_size=args.image_size, val_fraction=args.val_fraction, max_minutes=args.max_minutes,
                       seed=args.seed, device=args.device, workers=args.workers)

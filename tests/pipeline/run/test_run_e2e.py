@@ -21,7 +21,7 @@ def _files(root: Path) -> set[str]:
 
 def _args(seq, out, ckpt, *extra):
     return ["run", str(seq["frames"]), "--out", str(out), "--ckpt", ckpt, "--detections", str(seq["detections"]),
-            "--progress", "log", *extra]
+            "--progress", "log", "--threads", "1", *extra]
 
 
 def test_end_to_end_outputs(tmp_path, sequence, tiny_checkpoint, capsys):
