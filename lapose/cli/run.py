@@ -135,6 +135,12 @@ def run_command(args: argparse.Namespace) -> int:
         args.input = str(SAMPLE_SEQUENCE)
         args.out = args.out or SAMPLE_OUT
         args.blend = True
+        from pipeline.run.runner import DEFAULT_DETECTOR_CHECKPOINTS
+
+        if not (args.detections or args.detector or args.gt_masks) and \
+                not any(p.is_file() for p in DEFAULT_DETECTOR_CHECKPOINTS):
+            logging.getLogger("lapose.run").info("no bundled detector: using the sample's ground-truth masks")
+            args.gt_masks = True
         if os.path.exists(os.path.join(args.out, "manifest.json")) and not (args.resume or args.overwrite):
             args.overwrite = True  # the demo command can be repeated; it only ever replaces its own outputs
     if not args.out:
