@@ -186,7 +186,7 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
             step += 1
             if step % 20 == 0 or step == 1:
                 entry = {"step": step, "epoch": epoch, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"],
-                         **{k: round(float(v), 4) for k, v in losses.items()},
+                         **{k: round(float(v.detach()), 4) for k, v in losses.items()},
                          "minutes": (time.perf_counter() - start) / 60}
                 log_lines.append(json.dumps(entry))
                 LOG.info("step %d epoch %d loss %.3f", step, epoch, float(loss.detach()))
