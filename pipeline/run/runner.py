@@ -117,6 +117,7 @@ class RunSummary:
     seconds: float = 0.0
     stage_seconds: dict[str, float] = field(default_factory=dict)
     processed_objects: int = 0  # objects inferred in this invocation (for objects/s)
+    processed_frames: int = 0
     inference_seconds: float = 0.0
     nothing_to_do: bool = False
 
@@ -127,9 +128,11 @@ class RunSummary:
     def text(self) -> str:
         lines = [f"lapose run: {self.done}/{self.frames} frames done, {self.objects} objects in {self.tracks} tracks, "
                  f"{len(self.failed)} failed frame(s)"]
-        if self.processed_objects:
-            lines.append(f"  this invocation: {self.processed_objects} objects in {self.inference_seconds:.1f} s "
-                         f"({self.objects_per_second:.2f} objects/s); total {self.seconds:.1f} s")
+        if self.processed_frames:
+            fps = self.processed_frames / self.inference_seconds if self.inference_seconds > 0 else 0.0
+            lines.append(f"  this invocation: {self.processed_frames} frames, {self.processed_objects} objects in "
+                         f"{self.inference_seconds:.1f} s ({fps:.2f} frames/s, {self.objects_per_second:.2f} objects/s); "
+                         f"total {self.seconds:.1f} s")
         if self.stage_seconds:
             lines.append("  stages: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.stage_seconds.items()))
         for label, err in list(self.failed.items())[:20]:
@@ -417,6 +420,7 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
                     raise KeyboardInterrupt
                 n_obj = _process_chunk(prep, refs, reader, estimator, detector, manifest, out, stage)
                 summary.processed_objects += n_obj
+                summary.processed_frames += len(refs)
                 manifest.save()
                 progress.update(len(refs), n_obj)
     finally:
