@@ -89,6 +89,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     prep.add_argument("--data", required=True, help="dataset root with <split>_list.txt files, or an image folder")
     prep.add_argument("--split", default=None, help="only this split's list file (default: every *_list.txt)")
     prep.add_argument("--overwrite", action="store_true", help="replace existing _label.pkl files")
+    prep.add_argument("--intrinsics", default=None,
+                      help="real275, camera25, 'fx,fy,cx,cy,width,height' or a camera.json (default: the "
+                           "camera.json in or above --data)")
     prep.add_argument("--no-progress", action="store_true")
     prep.set_defaults(func=run_prepare)
 
@@ -187,6 +190,8 @@ def run_sequence(args) -> int:
 def run_prepare(args) -> int:
     from pipeline.synth.prepare import prepare_dataset
 
-    summary = prepare_dataset(args.data, split=args.split, overwrite=args.overwrite, progress=not args.no_progress)
+    intrinsics = parse_intrinsics(args.intrinsics) if args.intrinsics else None
+    summary = prepare_dataset(args.data, split=args.split, overwrite=args.overwrite, progress=not args.no_progress,
+                              intrinsics=intrinsics)
     print(json.dumps(summary))
     return 0
