@@ -128,8 +128,9 @@ def run_command(args: argparse.Namespace) -> int:
 
     _setup_logging()
     _set_threads(args.threads)
-    sample = args.input is None
+    sample = args.input is None or Path(args.input).resolve() == SAMPLE_SEQUENCE
     if sample:
+        # The README demo: `lapose run` (or `make demo`) on the bundled sample, repeatable.
         if not SAMPLE_SEQUENCE.is_dir():
             raise ValueError(f"no INPUT given and the bundled sample {SAMPLE_SEQUENCE} is missing")
         args.input = str(SAMPLE_SEQUENCE)
@@ -141,7 +142,8 @@ def run_command(args: argparse.Namespace) -> int:
                 not any(p.is_file() for p in DEFAULT_DETECTOR_CHECKPOINTS):
             logging.getLogger("lapose.run").info("no bundled detector: using the sample's ground-truth masks")
             args.gt_masks = True
-        if os.path.exists(os.path.join(args.out, "manifest.json")) and not (args.resume or args.overwrite):
+        if os.path.normpath(args.out) == os.path.normpath(SAMPLE_OUT) and \
+                os.path.exists(os.path.join(args.out, "manifest.json")) and not (args.resume or args.overwrite):
             args.overwrite = True  # the demo command can be repeated; it only ever replaces its own outputs
     if not args.out:
         raise ValueError("--out is required (the folder that receives every output)")
