@@ -58,6 +58,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto (a visible GPU, else CPU), cpu or cuda[:N]")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last finished epoch")
     p.add_argument("--no-augment", action="store_true", help="no colour augmentation / mask noise (DZI stays)")
+    p.add_argument("--no-dzi", action="store_true", help="no dynamic zoom-in: train on the test-time crop")
     p.add_argument("--refresh-sources", action="store_true",
                    help="re-read the list files every epoch (train while the generator is still adding images)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -99,7 +100,7 @@ def _config(args):
                        epochs=args.epochs, batch_size=args.batch_size, samples_per_epoch=args.samples_per_epoch,
                        workers=args.workers, seed=args.seed, device=args.device, init=args.init, resume=args.resume,
                        dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
-                       augment=not args.no_augment, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
+                       augment=not args.no_augment, dzi=not args.no_dzi, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
                        progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
                        time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min)
 

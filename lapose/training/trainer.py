@@ -77,6 +77,8 @@ class TrainConfig:
     dino_weights: str | None = None
     conv_weights: str | None = None
     augment: bool = True
+    #: Dynamic zoom-in of the crop (off: the deterministic test crop, e.g. to overfit a few samples).
+    dzi: bool = True
     #: Re-read every source's list file at the start of each epoch (train while a generator adds images).
     refresh_sources: bool = False
     max_steps: int | None = None
@@ -241,6 +243,8 @@ class TrainResult:
     final: str | None
     first_losses: dict = field(default_factory=dict)
     last_losses: dict = field(default_factory=dict)
+    #: With ``init``: the loss terms of the loaded model on the first batch (eval mode, before any step).
+    init_losses: dict = field(default_factory=dict)
 
 
 class _Run:
@@ -313,7 +317,7 @@ class _Run:
         fields = ["step", "epoch", "lr", *self.terms, "samples_per_s"]
         log = CsvLog(self.out / "log.csv", fields, keep_until_step=step if cfg.resume else None)
         self.net.to(self.device).train()
-        first, latest = {}, {}
+        first, latest, init_losses = {}, {}, {}
         t0, seen = time.perf_counter(), 0
         epoch, start_step = start_epoch, step
         try:
@@ -326,6 +330,9 @@ class _Run:
                     if step >= self.total_steps:
                         break
                     batch = to_device(batch, self.device)
+                    if step == start_step == 0 and cfg.init:
+                        # The loaded model's loss on the very first batch, before any update.
+                        init_losses = self._eval_losses(batch)
                     factor = lr_factor(step, self.total_steps, cfg.optim)
                     for group in self.optimizer.param_groups:
                         group["lr"] = cfg.optim.lr * factor
@@ -361,7 +368,16 @@ class _Run:
             log.close()
         seconds = time.perf_counter() - t0
         final = save_final()
-        return TrainResult(str(self.out), step, epoch + 1, seconds, seen / max(seconds, 1e-9), final, first, latest)
+        return TrainResult(str(self.out), step, epoch + 1, seconds, seen / max(seconds, 1e-9), final, first, latest,
+                           init_losses)
+
+    @torch.no_grad()
+    def _eval_losses(self, batch: dict) -> dict:
+        self.net.eval()
+        try:
+            return {k: float(v) for k, v in self.loss_fn(self.net, batch).items() if k in self.terms}
+        finally:
+            self.net.train()
 
     def _fit_budget(self, step: int, elapsed: float, start_step: int) -> None:
         """Re-fit ``total_steps`` to the time budget while the learning rate is still flat."""
@@ -406,7 +422,7 @@ def train(config: TrainConfig) -> TrainResult:
     from lapose.model.checkpoint import save_checkpoint
 
     model = build_training_model(config)
-    sample = SampleConfig.for_model(model.config, train=True, augment=config.augment)
+    sample = SampleConfig.for_model(model.config, train=config.dzi, augment=config.augment)
     run = _Run(config, model, sample, pose_losses, LOSS_TERMS, "pose")
 
     def final() -> str:
@@ -431,7 +447,7 @@ def train_scale(config: TrainConfig, image_size: int | None = None) -> TrainResu
     net = ScaleNet(ScaleNetConfig(**dataclasses.asdict(net_cfg)))
     if config.init:
         net.load_state_dict(load_scale_checkpoint(config.init).state_dict())
-    sample = SampleConfig(conv_size=None, dino_size=None, out_res=16, scale_size=net_cfg.img_size, train=True,
+    sample = SampleConfig(conv_size=None, dino_size=None, out_res=16, scale_size=net_cfg.img_size, train=config.dzi,
                           augment=config.augment, n_points=8, scale_agnostic=True)
     run = _Run(config, net, sample, scale_losses, ("total", "abs_err_m", "rel_err"), "scale")
 

@@ -1,0 +1,140 @@
+"""Trainer: schedule, gradient centralisation, loss goes down, resume after a kill, --init fine-tuning."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lapose.cli.main import main
+from lapose.cli.train import parse_mix
+from lapose.data.dataset import SourceSpec
+from lapose.model.checkpoint import load_checkpoint
+from lapose.training import OptimConfig, TrainConfig, centralise_gradients, evaluate_loss, lr_factor, read_log, train
+from lapose.training import trainer as trainer_mod
+
+FIXTURE = Path(__file__).parents[1] / "data" / "fixtures" / "nocs_tiny"
+
+
+def _config(out, **changes) -> TrainConfig:
+    base = dict(out=str(out), sources=(SourceSpec(str(FIXTURE)),), preset="tiny", epochs=2, batch_size=4,
+                samples_per_epoch=8, workers=0, seed=0, device="cpu", progress=False,
+                optim=OptimConfig(warmup_steps=2))
+    base.update(changes)
+    return TrainConfig(**base)
+
+
+def test_lr_schedule_warmup_flat_cosine():
+    cfg = OptimConfig()
+    assert lr_factor(0, 1000, cfg) == pytest.approx(0.001)
+    assert lr_factor(50, 1000, cfg) == pytest.approx(0.001 * 0.5 + 0.5)
+    assert lr_factor(100, 1000, cfg) == 1.0 and lr_factor(719, 1000, cfg) == 1.0
+    assert lr_factor(860, 1000, cfg) == pytest.approx(0.5)
+    assert lr_factor(1000, 1000, cfg) == pytest.approx(0.0, abs=1e-12)
+    values = [lr_factor(s, 1000, cfg) for s in range(720, 1001)]
+    assert all(a >= b for a, b in zip(values, values[1:]))
+
+
+def test_gradient_centralisation():
+    w = torch.nn.Parameter(torch.zeros(4, 3, 2, 2))
+    b = torch.nn.Parameter(torch.zeros(4))
+    w.grad = torch.randn(4, 3, 2, 2)
+    b.grad = torch.randn(4)
+    bias_grad = b.grad.clone()
+    centralise_gradients([w, b])
+    assert torch.allclose(w.grad.mean(dim=(1, 2, 3)), torch.zeros(4), atol=1e-6)
+    assert torch.equal(b.grad, bias_grad)                                 # 1-D tensors untouched
+
+
+def test_parse_mix():
+    assert parse_mix("3:1", 2) == [3.0, 1.0] and parse_mix("3", 2) == [3.0, 1.0] and parse_mix(None, 3) == [1, 1, 1]
+    with pytest.raises(ValueError, match="2 weights for 3"):
+        parse_mix("3:1", 3)
+
+
+@pytest.mark.slow
+def test_tiny_training_drives_the_loss_down(tmp_path):
+    """8 fixed samples (test crop, no augmentation), one batch per step: the loss falls within 20 steps."""
+    cfg = _config(tmp_path / "run", epochs=20, batch_size=8, samples_per_epoch=8, augment=False, dzi=False,
+                  sources=(SourceSpec(str(FIXTURE), frame_size=(640, 480)),), optim=OptimConfig(warmup_steps=2, lr=2e-3))
+    result = train(cfg)
+    rows = read_log(tmp_path / "run" / "log.csv")
+    assert len(rows) == result.steps == 20
+    totals = np.array([r["total"] for r in rows])
+    assert np.isfinite(totals).all()
+    assert totals[-4:].mean() < 0.85 * totals[:4].mean(), totals
+    for key in ("rotation", "translation", "size", "point_matching", "coord_conv", "coord_dino", "lr"):
+        assert key in rows[0]
+    ckpt = load_checkpoint(tmp_path / "run" / "model.pt")
+    assert ckpt.config.preset == "tiny" and ckpt.extra["steps"] == 20
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["steps"] == 20 and summary["samples_per_second"] > 0
+
+
+def test_resume_after_kill_reproduces_the_uninterrupted_run(tmp_path, monkeypatch):
+    ref = train(_config(tmp_path / "ref"))
+    ref_state = load_checkpoint(ref.final).model.state_dict()
+
+    real_save = trainer_mod.atomic_torch_save
+    calls = {"n": 0}
+
+    def save_then_die(obj, path):
+        real_save(obj, path)
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt("simulated kill after epoch 1")
+
+    monkeypatch.setattr(trainer_mod, "atomic_torch_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(tmp_path / "killed"))
+    assert not (tmp_path / "killed" / "model.pt").exists()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(_config(tmp_path / "killed"))
+    resumed = train(_config(tmp_path / "killed", resume=True))
+    assert resumed.steps == ref.steps
+    state = load_checkpoint(resumed.final).model.state_dict()
+    for key, value in ref_state.items():
+        assert torch.allclose(value.float(), state[key].float(), atol=1e-6), key
+    rows = read_log(tmp_path / "killed" / "log.csv")
+    assert [int(r["step"]) for r in rows] == list(range(ref.steps))
+
+
+def test_init_starts_from_the_given_weights(tmp_path):
+    base = train(_config(tmp_path / "base", epochs=1))
+    loaded = load_checkpoint(base.final).model
+    fine = train(_config(tmp_path / "fine", epochs=1, init=base.final, seed=5))
+    # First batch of the fine-tuning run, rebuilt the same way the trainer builds it.
+    run = trainer_mod._Run(_config(tmp_path / "probe", seed=5), loaded, trainer_mod.SampleConfig.for_model(
+        loaded.config, train=True), trainer_mod.pose_losses, trainer_mod.LOSS_TERMS, "pose")
+    first_batch = next(iter(run.loader(0)))
+    expected = evaluate_loss(loaded, first_batch)
+    assert fine.init_losses["total"] == pytest.approx(expected["total"], rel=1e-5)
+    scratch = evaluate_loss(trainer_mod.build_training_model(_config(tmp_path / "x", seed=5)), first_batch)
+    assert abs(scratch["total"] - expected["total"]) > 1e-3
+
+
+def test_init_with_another_architecture_is_refused(tmp_path):
+    from lapose.model.checkpoint import write_random_checkpoint
+
+    ckpt = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
+    with pytest.raises(ValueError, match="another architecture"):
+        train(_config(tmp_path / "run", init=ckpt, ablation="E"))
+
+
+def test_cli_train_and_train_scale(tmp_path, capsys):
+    rc = main(["train", "--preset", "tiny", "--data", str(FIXTURE), "--data", str(FIXTURE), "--mix", "3:1",
+               "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "4", "--samples-per-epoch", "8",
+               "--workers", "0", "--device", "cpu", "--no-progress", "--warmup-steps", "1"])
+    assert rc == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["steps"] == 2 and Path(report["final"]).exists()
+    rc = main(["train-scale", "--preset", "tiny", "--data", str(FIXTURE), "--out", str(tmp_path / "scale"),
+               "--epochs", "1", "--batch-size", "4", "--samples-per-epoch", "8", "--workers", "0", "--device", "cpu",
+               "--no-progress"])
+    assert rc == 0
+    from lapose.model.checkpoint import load_scale_checkpoint
+
+    net = load_scale_checkpoint(tmp_path / "scale" / "scale.pt")
+    assert net.cfg.img_size == 64
+    assert main(["train", "--data", str(FIXTURE), "--out", str(tmp_path / "r2"), "--mix", "1:2"]) == 2
+    assert "--mix" in capsys.readouterr().err
