@@ -66,6 +66,9 @@ class Detector:
     score_threshold: float = 0.05
     mask_threshold: float = 0.5
     batch_size: int = 4
+    #: Boxes overlapping more than this across categories keep only the best-scoring one: Mask R-CNN's
+    #: NMS is per class, so one can may otherwise come out as a can and a bottle.
+    cross_class_nms_iou: float = 0.7
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str = "cpu", **kwargs) -> "Detector":
@@ -86,8 +89,14 @@ class Detector:
                 batch = [torch.as_tensor(np.ascontiguousarray(im), device=self.device).permute(2, 0, 1).float() / 255.0
                          for im in images[start:start + self.batch_size]]
                 for res in self.model(batch):
+                    from torchvision.ops import nms
+
                     dets = []
-                    keep = res["scores"] >= self.score_threshold
+                    keep = torch.zeros_like(res["scores"], dtype=torch.bool)
+                    candidates = torch.nonzero(res["scores"] >= self.score_threshold).flatten()
+                    if len(candidates):
+                        kept = nms(res["boxes"][candidates], res["scores"][candidates], self.cross_class_nms_iou)
+                        keep[candidates[kept]] = True
                     masks = (res["masks"][keep, 0] >= self.mask_threshold).cpu().numpy()
                     for label, score, mask in zip(res["labels"][keep].tolist(), res["scores"][keep].tolist(), masks):
                         bbox = mask_to_bbox(mask)
