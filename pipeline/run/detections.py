@@ -250,6 +250,7 @@ def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
     else:
         image_to_frame = _numeric_lookup(frames)
 
+    known_ids = {int(im["id"]) for im in images} if images is not None else set()
     per_frame: dict[int, list[tuple[dict, str]]] = {}
     skipped = 0
     declared_size = None
@@ -269,7 +270,7 @@ def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
             class_id = cat_id
         image_id = int(ann["image_id"])
         if image_id not in image_to_frame:
-            if images is not None and image_id not in {int(im["id"]) for im in images}:
+            if images is not None and image_id not in known_ids:
                 raise DetectionsFormatError(f"{where}: image_id {image_id} is not in 'images'")
             skipped += 1
             continue
