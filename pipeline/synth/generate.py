@@ -32,7 +32,6 @@ import numpy as np
 from lapose import __version__
 from lapose.categories import CATEGORIES, category
 from lapose.formats import nocs_dataset as nd
-from lapose.geometry.camera import REAL275, Intrinsics
 
 from .render import RenderConfig
 from .scene import SceneConfig, sample_scene

@@ -23,10 +23,11 @@ import numpy as np
 from lapose.categories import category
 from lapose.formats import nocs_dataset as nd
 
-from .generate import (PROGRESS_DIR, STAGING_DIR, GeneratorError, RunLock, ShapeLibrary, _append_record, _progress, _remove_empty,
-                       check_blender, check_output_folder, read_records, remove_stale_temporaries, run_workers)
+from .generate import (PROGRESS_DIR, STAGING_DIR, GeneratorError, RunLock, ShapeLibrary, _append_record, _progress,
+                       _remove_empty, check_blender, check_output_folder, read_records, remove_stale_temporaries,
+                       run_workers)
 from .render import RenderConfig
-from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, look_target, sample_scene
+from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, sample_scene
 
 RECORD_NAME = "sequence"
 
