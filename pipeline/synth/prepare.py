@@ -53,7 +53,10 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nda
 
 def robust_umeyama(src: np.ndarray, dst: np.ndarray, rounds: int = 3, factor: float = 3.0
                    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """Umeyama with trimming: refit on pixels whose residual ≤ max(factor·median, 1 mm). Returns (s, R, t, inliers)."""
+    """Umeyama with trimming: refit on pixels whose residual ≤ max(factor·median, 1 mm).
+
+    Returns ``(s, R, t, inliers)``.
+    """
     inliers = np.ones(len(src), dtype=bool)
     scale, R, t = umeyama(src, dst)
     for _ in range(rounds):
@@ -118,7 +121,8 @@ def label_from_files(prefix: str, intrinsics: Intrinsics, mug_meta: dict | None 
     n = len(rows)
     return nd.make_label([r[0].cls_id for r in rows], [r[0].inst_id for r in rows], [r[0].model_name for r in rows],
                          np.asarray([r[1] for r in rows]).reshape(n, 4), np.asarray([r[2] for r in rows]),
-                         np.asarray([r[3] for r in rows]).reshape(n, 3, 3), np.asarray([r[4] for r in rows]).reshape(n, 3),
+                         np.asarray([r[3] for r in rows]).reshape(n, 3, 3),
+                         np.asarray([r[4] for r in rows]).reshape(n, 3),
                          [r[6] for r in rows], np.asarray([r[5] for r in rows]).reshape(n, 3))
 
 
