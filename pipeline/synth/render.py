@@ -200,7 +200,7 @@ class Renderer:
         if t["kind"] != "plain":
             coords = nt.nodes.new("ShaderNodeTexCoord")
             mapping = nt.nodes.new("ShaderNodeMapping")
-            scale = t["scale"] * TABLE_SIZE_M if t["kind"] != "image" else 1.0
+            scale = t["scale"] * TABLE_SIZE_M if t["kind"] != "image" else TABLE_SIZE_M / t["image_tile_m"]
             mapping.inputs["Scale"].default_value = (scale, scale, scale)
             mapping.inputs["Rotation"].default_value = (0.0, 0.0, np.radians(t["rotation_deg"]))
             nt.links.new(coords.outputs["Object" if t["kind"] != "image" else "UV"], mapping.inputs["Vector"])

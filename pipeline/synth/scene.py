@@ -158,6 +158,7 @@ def _table(rng: np.random.Generator, backgrounds: Sequence[str]) -> dict:
              "rotation_deg": float(rng.uniform(0, 360))}
     if kind == "image":
         table["image"] = str(backgrounds[int(rng.integers(len(backgrounds)))])
+        table["image_tile_m"] = float(rng.uniform(0.5, 2.0))  # side of one repeat of the image, metres
     return table
 
 

@@ -172,6 +172,13 @@ def test_cli_rejects_bad_arguments_before_rendering(tmp_path, capsys):
     assert "--intrinsics" in capsys.readouterr().err
     assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--categories", "cup"]) == 2
     assert "unknown category" in capsys.readouterr().err
+    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--backgrounds",
+                 str(tmp_path / "nope")]) == 2
+    assert "--backgrounds" in capsys.readouterr().err
+    (tmp_path / "meshes" / "cup").mkdir(parents=True)
+    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--meshes",
+                 str(tmp_path / "meshes")]) == 2
+    assert "sub-folders must be category names" in capsys.readouterr().err
     assert main(["data", "sequence", "--out", str(tmp_path / "s"), "--frames", "0"]) == 2
     assert main(["data", "prepare", "--data", str(tmp_path / "missing")]) == 2
     assert not (tmp_path / "d" / "train").exists() and not (tmp_path / "s" / "frames").exists()
