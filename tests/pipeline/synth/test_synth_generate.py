@@ -234,3 +234,20 @@ def test_a_second_live_run_on_the_same_split_is_refused(tmp_path):
     (out / "train" / "00000").mkdir(parents=True)
     (out / "train" / "00000" / ".tmp-abc0000_color.png").write_bytes(b"half")
     assert remove_stale_temporaries([str(out / "train")]) == 1
+
+
+def test_test_split_beside_train_uses_unseen_shapes(small_dataset, tmp_path):
+    from pipeline.synth.generate import generate
+
+    root, config = small_dataset
+    copy = tmp_path / "both"
+    shutil.copytree(root, copy)
+    generate(small_config(copy, images=2, seed=9, split="test"))
+    manifest = json.loads((copy / "manifest.json").read_text())
+    train_ids = set(manifest["splits"]["train"]["shape_ids"])
+    test_ids = set(manifest["splits"]["test"]["shape_ids"])
+    assert test_ids and all("_test_" in m for m in test_ids) and not train_ids & test_ids
+    assert len(nd.read_list(copy / "test_list.txt")) == 2 and len(nd.read_list(copy / "train_list.txt")) == 4
+    assert (copy / "obj_models" / "synth_test.pkl").exists() and (copy / "obj_models" / "synth_train.pkl").exists()
+    label = nd.read_label(nd.image_files(copy / "test/00000/0001")["label"])
+    assert set(label) >= set(nd.TEST_LABEL_FIELDS)
