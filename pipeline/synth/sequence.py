@@ -169,8 +169,12 @@ def render_sequence(config: SequenceConfig) -> dict:
     settings_path = os.path.join(config.out, PROGRESS_DIR, f"{RECORD_NAME}.config.json")
     if os.path.exists(settings_path):
         with open(settings_path, encoding="utf-8") as handle:
-            if json.load(handle) != json.loads(json.dumps(settings)):
-                raise ValueError(f"{config.out} holds a sequence made with other settings; use a new folder")
+            previous = json.load(handle)
+        current = json.loads(json.dumps(settings))
+        if previous != current:
+            changed = sorted(k for k in set(previous) | set(current) if previous.get(k) != current.get(k))
+            raise ValueError(f"{config.out} holds a sequence made with other settings ({', '.join(changed)} "
+                             f"differ); resume with the same arguments or use a new folder")
     else:
         nd.atomic_write_text(settings_path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
     nd.write_camera(config.out, config.scene.intrinsics)
