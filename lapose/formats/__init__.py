@@ -2,6 +2,10 @@
 
 * :mod:`.poses` — ``poses.jsonl`` per-frame 9DoF poses (schema ``poses_schema.json``,
   docs/pose_format.md), shared by the pipeline and the Blender add-on.
+* :mod:`.nocs_dataset` — the NOCS CAMERA25/REAL275 per-image layout (color, coord, mask,
+  depth, meta, label pkl, list files, ``camera.json``; docs/data_generator.md).
+* :mod:`.nocs_results` — NOCS-format results pkls consumed by the metrics (docs/metrics.md).
+* :mod:`.png` — a numpy PNG writer for code that runs without OpenCV (the add-on).
 
 Import the module you need (``from lapose.formats import poses``); this package imports nothing.
 """
