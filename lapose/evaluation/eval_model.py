@@ -153,6 +153,7 @@ def plot_uncertainty(path: str | os.PathLike, items: list[dict], dpi: int = 110)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import LogNorm
     from matplotlib.figure import Figure
+    from matplotlib.ticker import NullFormatter
 
     from lapose.data.dataset import IMAGENET_MEAN, IMAGENET_STD
     from lapose.formats.nocs_results import atomic_write_bytes
@@ -189,10 +190,12 @@ def plot_uncertainty(path: str | os.PathLike, items: list[dict], dpi: int = 110)
                 finite = img[np.isfinite(img)]
                 lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (1e-3, 1.0)
                 im = ax.imshow(img, cmap="magma", norm=LogNorm(vmin=max(lo, 1e-6), vmax=max(hi, lo * 1.01, 1e-5)))
-                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+                bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+                bar.ax.yaxis.set_minor_formatter(NullFormatter())
+                bar.ax.tick_params(labelsize=6)
             elif kind == "err":
                 im = ax.imshow(img, cmap="viridis", vmin=0, vmax=0.3)
-                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02).ax.tick_params(labelsize=6)
             else:
                 ax.imshow(img)
         axes[row][0].set_ylabel(it.get("label", ""), fontsize=8)
