@@ -45,6 +45,9 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_POSE_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "lapose_default.pt",
                                               REPO_ROOT / "models" / "default.pt")
 DEFAULT_DETECTOR_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "detector_default.pt",)
+#: Scale nets looked for beside the bundled pose checkpoint when --scale-ckpt is not given.
+DEFAULT_SCALE_CHECKPOINTS: tuple[Path, ...] = tuple(REPO_ROOT / "models" / name for name in (
+    "lapose_default_scale.pt", "scale_default.pt", "scale.pt", "lapose_scale_default.pt"))
 
 DETECTIONS_HELP = ("give --detections FILE (COCO instance JSON with masks, or a NOCS/DualPoseNet results pkl "
                    "or folder of them), --gt-masks (generated sequences), or --detector CKPT (train one with "
@@ -313,6 +316,7 @@ class PreparedRun:
     camera: CameraModel
     detections: DetectionSet | None
     checkpoint: str
+    scale_checkpoint: str | None
     detector_checkpoint: str | None
     inference: dict
     post: dict
@@ -344,8 +348,11 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         detector_ckpt = resolve_checkpoint(cfg.detector, DEFAULT_DETECTOR_CHECKPOINTS, "detector", DETECTIONS_HELP)
     checkpoint = resolve_checkpoint(cfg.checkpoint, DEFAULT_POSE_CHECKPOINTS, "pose",
                                     "give one with --ckpt CKPT (see docs/pipeline.md)")
-    if cfg.scale_checkpoint is not None and not os.path.isfile(cfg.scale_checkpoint):
-        raise FileNotFoundError(f"scale checkpoint {cfg.scale_checkpoint!r} does not exist")
+    scale_checkpoint = cfg.scale_checkpoint
+    if scale_checkpoint is not None and not os.path.isfile(scale_checkpoint):
+        raise FileNotFoundError(f"scale checkpoint {scale_checkpoint!r} does not exist")
+    if scale_checkpoint is None and cfg.checkpoint is None:  # the bundled model: use its bundled scale net
+        scale_checkpoint = next((str(p) for p in DEFAULT_SCALE_CHECKPOINTS if p.is_file()), None)
     inference = {
         "input": os.path.abspath(cfg.input) if "*" not in cfg.input else cfg.input,
         "frames": len(frames),
@@ -356,8 +363,8 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         "detector": None if detector_ckpt is None else {"path": os.path.abspath(detector_ckpt),
                                                         "sha256": file_sha256(detector_ckpt)},
         "model": {"path": os.path.abspath(checkpoint), "sha256": file_sha256(checkpoint)},
-        "scale_model": None if cfg.scale_checkpoint is None else {
-            "path": os.path.abspath(cfg.scale_checkpoint), "sha256": file_sha256(cfg.scale_checkpoint)},
+        "scale_model": None if scale_checkpoint is None else {
+            "path": os.path.abspath(scale_checkpoint), "sha256": file_sha256(scale_checkpoint)},
         "min_score": cfg.min_score,
         "chunk_frames": cfg.chunk_frames,
         "batch_size": cfg.batch_size,
@@ -368,7 +375,8 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         "smooth_sigma": cfg.smooth_sigma, "tracker": asdict(cfg.tracker),
         "overlays": cfg.overlays, "video": cfg.video, "heatmap": cfg.heatmap, "bop_scene_id": cfg.bop_scene_id,
     }
-    return PreparedRun(cfg, frames, size, camera, detections, checkpoint, detector_ckpt, inference, post)
+    return PreparedRun(cfg, frames, size, camera, detections, checkpoint, scale_checkpoint, detector_ckpt,
+                       inference, post)
 
 
 def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
@@ -384,7 +392,7 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
     out = Path(cfg.out)
     # Load models before touching OUT, so a wrong checkpoint leaves nothing behind.
     if estimator is None:
-        estimator = load_estimator(prep.checkpoint, cfg.scale_checkpoint, cfg.device, cfg.batch_size)
+        estimator = load_estimator(prep.checkpoint, prep.scale_checkpoint, cfg.device, cfg.batch_size)
     if prep.detections is None and detector is None:
         detector = load_detector(prep.detector_checkpoint, cfg.device)
     frame_inputs = [{"index": r.index, "image": r.label} for r in prep.frames]
