@@ -19,7 +19,7 @@ test: venv
 	$(BIN)/python -m pytest -q
 
 demo: venv
-	$(BIN)/lapose run examples/sample_sequence --out out/sample_run
+	$(BIN)/lapose run
 
 clean-venv:
 	rm -rf $(VENV)
