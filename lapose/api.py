@@ -1,0 +1,257 @@
+"""The public scripting facade of LaPose Studio: the few calls a user script needs (docs/api.md).
+
+>>> from lapose import api
+>>> frames = api.read_poses("out/run/poses.jsonl")                      # doctest: +SKIP
+>>> summary = api.run_sequence("examples/sample_sequence", "out/run", gt_masks=True)  # doctest: +SKIP
+
+Every function is a thin wrapper over the module that owns the work (named in its docstring);
+no logic lives here.  ``import lapose.api`` is light: torch, bpy, cv2 and the generator are
+imported inside the functions that need them.  Units and frames are the project's
+(docs/conventions.md): metres, OpenCV camera frame (x right, y down, z forward), pixel
+centres at integers.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # for annotations only; never imported at run time here
+    import numpy as np
+
+    from lapose.formats.poses import FramePoses
+    from lapose.geometry.camera import Intrinsics
+    from lapose.model.inference import Detection, PoseEstimator, PoseResult
+    from pipeline.run.runner import RunSummary
+
+__all__ = ["load_estimator", "estimate_poses", "run_sequence", "read_poses", "write_poses", "read_camera",
+           "evaluate_results", "generate_dataset", "render_sequence", "build_addon", "preview_scene"]
+
+
+# ------------------------------------------------------------------------------ model
+def load_estimator(ckpt: str | os.PathLike | None = None, scale_ckpt: str | os.PathLike | None = None,
+                   device: str = "cpu", batch_size: int = 16) -> "PoseEstimator":
+    """Load a :class:`lapose.model.inference.PoseEstimator`.
+
+    ``ckpt`` None means the bundled model (``models/lapose_default.pt`` …, the same files
+    ``lapose run`` looks for, together with its bundled scale net); without one a ``ValueError``
+    says so.  ``device``: ``"cpu"`` or ``"cuda[:N]"``.  Delegates to
+    :func:`pipeline.run.runner.resolve_checkpoint` and :func:`pipeline.run.runner.load_estimator`.
+    """
+    from pipeline.run import runner
+
+    bundled = ckpt is None
+    path = runner.resolve_checkpoint(None if bundled else os.fspath(ckpt), runner.DEFAULT_POSE_CHECKPOINTS,
+                                     "pose", "pass ckpt= (a checkpoint from `lapose train`)")
+    scale = None if scale_ckpt is None else os.fspath(scale_ckpt)
+    if scale is not None and not os.path.isfile(scale):
+        raise FileNotFoundError(f"scale checkpoint {scale!r} does not exist")
+    if scale is None and bundled:  # the bundled pose model goes with its bundled scale net, as in `lapose run`
+        scale = next((str(p) for p in runner.DEFAULT_SCALE_CHECKPOINTS if p.is_file()), None)
+    return runner.load_estimator(path, scale, device, batch_size)
+
+
+def estimate_poses(image_rgb: "np.ndarray", intrinsics: "Intrinsics | np.ndarray",
+                   detections: Sequence["Detection | Mapping[str, Any]"],
+                   estimator: "PoseEstimator") -> list["PoseResult"]:
+    """9DoF poses of the detected objects in one RGB frame (``PoseEstimator.predict`` on one frame).
+
+    ``image_rgb``: (H, W, 3) uint8 RGB.  ``intrinsics``: an :class:`~lapose.geometry.camera.Intrinsics`
+    or a 3x3 K (the image size is then taken from ``image_rgb``).  ``detections``:
+    :class:`lapose.model.inference.Detection` objects or mappings with the same keys
+    (``class_id`` 1..6, ``bbox`` [y1, x1, y2, x2], ``mask`` (H, W) bool, ``score``).
+    Returns one :class:`~lapose.model.inference.PoseResult` per detection, in order
+    (R object→camera, t and size in metres, OpenCV camera frame).
+    """
+    import numpy as np
+
+    from lapose.geometry.camera import Intrinsics
+    from lapose.model.inference import Detection
+
+    if not isinstance(intrinsics, Intrinsics):
+        K = np.asarray(intrinsics, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"intrinsics must be an Intrinsics or a 3x3 K matrix, got shape {K.shape}")
+        height, width = np.asarray(image_rgb).shape[:2]
+        intrinsics = Intrinsics.from_K(K, width, height)
+    dets = [d if isinstance(d, Detection) else Detection(**dict(d)) for d in detections]
+    return estimator.predict([(image_rgb, intrinsics, dets)])[0]
+
+
+# ------------------------------------------------------------------------------ pipeline
+def _run_parser() -> argparse.ArgumentParser:
+    from lapose.cli import run as run_cli
+
+    parser = argparse.ArgumentParser(prog="lapose")
+    run_cli.register(parser.add_subparsers(dest="command"))
+    return parser
+
+
+def run_sequence(input: str | os.PathLike, out: str | os.PathLike, **options: Any) -> "RunSummary":
+    """``lapose run INPUT --out OUT`` from Python; returns the :class:`pipeline.run.runner.RunSummary`.
+
+    ``options`` are ``lapose run``'s options under their argparse names (long flag, ``-`` → ``_``):
+    e.g. ``gt_masks=True``, ``ckpt="model.pt"``, ``detections="dets.json"``, ``camera="camera.json"``,
+    ``object_size=["mug.y=0.095"]``, ``smooth=2.0``, ``no_video=True``, ``overwrite=True``,
+    ``progress="none"``, ``blend=True`` (also saves ``OUT/scene.blend``).  Unset options keep the CLI
+    defaults.  The options go through :func:`lapose.cli.run.config_from_args` (the CLI's own
+    validation) to :func:`pipeline.run.runner.run_pipeline`.  ``summary.failed`` lists frames
+    that could not be processed.
+    """
+    from lapose.cli import run as run_cli
+    from pipeline.run.runner import run_pipeline
+
+    args = _run_parser().parse_args(["run", os.fspath(input), "--out", os.fspath(out)])
+    known = set(vars(args)) - {"command", "func", "input", "out"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"run_sequence: unknown option(s) {', '.join(unknown)}; "
+                         f"expected some of {', '.join(sorted(known))}")
+    for name, value in options.items():
+        setattr(args, name, value)
+    if args.threads is not None:
+        raise ValueError("run_sequence: set torch threads in your script (torch.set_num_threads), not threads=")
+    summary = run_pipeline(run_cli.config_from_args(args))
+    if args.blend and summary.done:
+        run_cli.write_blend(os.fspath(out))
+    return summary
+
+
+# ------------------------------------------------------------------------------ files
+def read_poses(path: str | os.PathLike) -> list["FramePoses"]:
+    """Every record of a ``poses.jsonl`` (validated), as :class:`lapose.formats.poses.FramePoses`.
+
+    Delegates to :func:`lapose.formats.poses.read_poses` (format: docs/pose_format.md).
+    """
+    from lapose.formats import poses
+
+    return poses.read_poses(path)
+
+
+def write_poses(path: str | os.PathLike, frames: Iterable["FramePoses | Mapping"], overwrite: bool = True):
+    """Write ``frames`` as a ``poses.jsonl`` atomically (validated first); returns the path.
+
+    Delegates to :func:`lapose.formats.poses.write_poses`; ``overwrite=False`` refuses an existing file.
+    """
+    from lapose.formats import poses
+
+    return poses.write_poses(path, frames, overwrite=overwrite)
+
+
+def read_camera(path: str | os.PathLike) -> "Intrinsics":
+    """The :class:`~lapose.geometry.camera.Intrinsics` of a ``camera.json`` (``K``, ``width``,
+    ``height``; a file or a folder holding one).  Delegates to :func:`lapose.formats.nocs_dataset.read_camera`."""
+    from lapose.formats import nocs_dataset
+
+    return nocs_dataset.read_camera(path)
+
+
+# ------------------------------------------------------------------------------ metrics
+def evaluate_results(records: Iterable[Mapping] | str | os.PathLike, out: str | os.PathLike | None = None,
+                     legacy: bool = True, plots: bool = False) -> dict:
+    """LaPose's corrected NOCS metrics (APs in percent) of NOCS-format results records.
+
+    ``records``: result dicts (``lapose.formats.nocs_results.make_record``), or a ``.pkl`` file /
+    folder of ``results_*.pkl``.  Returns the ``metrics.json`` dict (docs/metrics.md).  With
+    ``out``, also writes ``out/metrics.json`` and ``curves.json`` (and PNG curves with ``plots``),
+    exactly as ``lapose metrics``.  Delegates to :mod:`lapose.evaluation.metrics`.
+    """
+    from lapose.evaluation import metrics
+
+    if out is None:
+        if plots:
+            raise ValueError("evaluate_results: plots=True needs out= (the folder for the PNG curves)")
+        return metrics.evaluate_results(records, legacy=legacy)
+    return metrics.evaluate_and_write(records, out, legacy=legacy, plots=plots)
+
+
+# ------------------------------------------------------------------------------ synthetic data
+def _scene_config(intrinsics, categories, **fields):
+    from lapose.categories import CATEGORIES, category
+    from lapose.cli.data import parse_intrinsics
+    from pipeline.synth.scene import SceneConfig
+
+    if isinstance(intrinsics, str):
+        intrinsics = parse_intrinsics(intrinsics)
+    cats = tuple(category(c).name for c in categories) if categories else CATEGORIES
+    return SceneConfig(intrinsics=intrinsics, categories=cats, **fields)
+
+
+def generate_config(out: str | os.PathLike, images: int, seed: int = 0, split: str = "train", *,
+                    quality: str = "fast", objects: tuple[int, int] = (1, 5), distractors: int = 2,
+                    categories: Sequence[str] | None = None, intrinsics: "str | Intrinsics" = "real275",
+                    meshes: str | None = None, workers: int = 2, limit: int | None = None, progress: bool = True):
+    """The :class:`pipeline.synth.generate.GenerateConfig` that ``lapose data generate`` builds for
+    the same options (``quality``: fast | balanced | high; ``objects``: (min, max) per image;
+    ``intrinsics``: real275 | camera25 | 'fx,fy,cx,cy,w,h' | camera.json | an Intrinsics)."""
+    from pipeline.synth.generate import GenerateConfig
+    from pipeline.synth.render import render_preset
+
+    scene = _scene_config(intrinsics, categories, min_objects=objects[0], max_objects=objects[1],
+                          max_distractors=distractors)
+    return GenerateConfig(out=os.fspath(out), images=images, seed=seed, split=split, workers=workers,
+                          render=render_preset(quality), scene=scene, meshes=meshes, limit=limit,
+                          progress=progress)
+
+
+def generate_dataset(out: str | os.PathLike, images: int, seed: int = 0, split: str = "train",
+                     **options: Any) -> dict:
+    """Render a NOCS-layout synthetic dataset with Blender (``lapose data generate``); returns its manifest.
+
+    Resumes when ``out`` already holds part of this split.  ``options``: see :func:`generate_config`.
+    Delegates to :func:`pipeline.synth.generate.generate` (docs/data_generator.md).
+    """
+    from pipeline.synth.generate import generate
+
+    return generate(generate_config(out, images, seed, split, **options))
+
+
+#: Sequence views come from a little higher and closer than single images, so that the whole
+#: camera path frames every object: the values ``lapose data sequence`` uses (lapose/cli/data.py;
+#: tests/test_api.py checks that both build the same config).
+_SEQUENCE_VIEW = {"elevation_deg": (28.0, 55.0), "distance_factor": (1.0, 1.08)}
+
+
+def sequence_config(out: str | os.PathLike, frames: int, seed: int = 0, *, path: str = "handheld",
+                    objects: int = 4, sweep_deg: float = 70.0, split: str = "test", quality: str = "balanced",
+                    categories: Sequence[str] | None = None, intrinsics: "str | Intrinsics" = "real275",
+                    workers: int = 2, progress: bool = True):
+    """The :class:`pipeline.synth.sequence.SequenceConfig` that ``lapose data sequence`` builds for
+    the same options (``path``: handheld | orbit; ``sweep_deg``: azimuth covered, degrees)."""
+    from pipeline.synth.render import render_preset
+    from pipeline.synth.sequence import SequenceConfig
+
+    scene = _scene_config(intrinsics, categories, min_objects=objects, max_objects=objects, max_distractors=0,
+                          **_SEQUENCE_VIEW)
+    return SequenceConfig(out=os.fspath(out), frames=frames, seed=seed, path=path, sweep_deg=sweep_deg,
+                          objects=objects, split=split, workers=workers, render=render_preset(quality),
+                          scene=scene, progress=progress)
+
+
+def render_sequence(out: str | os.PathLike, frames: int, seed: int = 0, **options: Any) -> dict:
+    """Render a static scene along a smooth camera path (``lapose data sequence``): frames/, NOCS
+    layout, camera.json and ``poses_gt.jsonl``; returns the summary.  ``options``: see
+    :func:`sequence_config`.  Delegates to :func:`pipeline.synth.sequence.render_sequence`."""
+    from pipeline.synth.sequence import render_sequence as render
+
+    return render(sequence_config(out, frames, seed, **options))
+
+
+# ------------------------------------------------------------------------------ Blender
+def build_addon(out: str | os.PathLike, validate: bool = True):
+    """Build (and validate) the Blender extension zip in ``out`` (``lapose addon build``); returns
+    the build result (``.zip_path``, ``.staging``).  Delegates to :func:`lapose.cli.addon.build_extension`."""
+    from lapose.cli.addon import build_extension
+
+    return build_extension(out, validate=validate)
+
+
+def preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, proxy: str = "BOX",
+                  preview_dir: str | os.PathLike | None = None, video: str | os.PathLike | None = None,
+                  samples: int = 16) -> dict:
+    """Save the AR-preview ``.blend`` of a ``poses.jsonl`` headless (``lapose addon scene``), optionally
+    rendering PNGs / an MP4.  ``proxy``: BOX | MESH.  Delegates to :func:`lapose.cli.addon.write_preview_scene`."""
+    from lapose.cli.addon import write_preview_scene
+
+    return write_preview_scene(poses, blend, proxy, preview_dir, video, samples)
