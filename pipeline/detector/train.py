@@ -40,6 +40,7 @@ class TrainConfig:
     device: str = "cpu"
     workers: int = 0
     model: DetectorConfig = field(default_factory=DetectorConfig)
+    init: str | None = None  # start from this detector checkpoint (its architecture wins over ``model``)
 
 
 @dataclass
@@ -116,7 +117,13 @@ def evaluate_detector(detector: Detector, prefixes: list[str], iou: float = 0.5)
         recall = ctp / n_gt[c] if len(hits) else np.zeros(0)
         precision = ctp / np.maximum(ctp + cfp, 1) if len(hits) else np.zeros(0)
         per[CATEGORIES[c - 1]] = _voc_ap(recall, precision)
-    return {"mask_ap50": float(np.mean(list(per.values()))) if per else float("nan"),
+    everything = [item for c in scored for item in scored[c]]
+    total_gt = max(sum(n_gt.values()), 1)
+    at = {}
+    for thr in (0.1, 0.2, 0.3, 0.5, 0.7):
+        kept = [hit for score, hit in everything if score >= thr]
+        at[f"{thr:g}"] = {"precision": sum(kept) / max(len(kept), 1), "recall": sum(kept) / total_gt}
+    return {"mask_ap50": float(np.mean(list(per.values()))) if per else float("nan"), "at_score": at,
             "per_category_ap50": per, "precision": tp / max(tp + fp, 1), "recall": tp / max(sum(n_gt.values()), 1),
             "images": len(prefixes), "instances": int(sum(n_gt.values()))}
 
@@ -146,7 +153,14 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     torch.manual_seed(cfg.seed)
     model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size,
                                   "max_size": max(cfg.model.max_size, 2 * cfg.image_size)})
-    model = build_maskrcnn(model_cfg).to(cfg.device)
+    if cfg.init is not None:
+        from .inference import load_detector_checkpoint
+
+        model, init_cfg, _ = load_detector_checkpoint(cfg.init, cfg.device)
+        model_cfg = DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size})
+        model.transform.min_size = (cfg.image_size,)
+    else:
+        model = build_maskrcnn(model_cfg).to(cfg.device)
     loader = DataLoader(DetectionDataset(train, train=True, seed=cfg.seed), batch_size=cfg.batch_size, shuffle=True,
                         collate_fn=collate, num_workers=cfg.workers,
                         generator=torch.Generator().manual_seed(cfg.seed))
@@ -201,7 +215,8 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     detector = Detector(model, model_cfg, cfg.device)
     metrics = evaluate_detector(detector, val) if val else {}
     extra = {"train_images": len(train), "val_images": len(val), "steps": step, "seconds": seconds,
-             "data": str(Path(cfg.data).resolve()), "seed": cfg.seed}
+             "data": str(Path(cfg.data).resolve()), "seed": cfg.seed, "init": cfg.init, "lr": cfg.lr,
+             "epochs": cfg.epochs, "batch_size": cfg.batch_size, "image_size": cfg.image_size}
     save_detector_checkpoint(ckpt, model, model_cfg, metrics, extra)
     atomic_write_json(out / "eval.json", {"metrics": metrics, **extra})
     from pipeline.run.manifest import atomic_write_bytes
