@@ -68,7 +68,7 @@ class Detector:
     batch_size: int = 4
     #: Boxes overlapping more than this across categories keep only the best-scoring one: Mask R-CNN's
     #: NMS is per class, so one can may otherwise come out as a can and a bottle.
-    cross_class_nms_iou: float = 0.7
+    cross_class_nms_iou: float = 0.5
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, device: str = "cpu", **kwargs) -> "Detector":
