@@ -131,7 +131,6 @@ def test_run_sequence_options(tmp_path, tiny_ckpt):
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.slow
 def test_run_sequence_two_frames(tmp_path, tiny_ckpt):
     import shutil
 

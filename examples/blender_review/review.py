@@ -58,7 +58,10 @@ def main(build_folder: str, poses: str, out: str) -> None:
     print(f"imported {len(tracks)} tracks over {scene.frame_end - scene.frame_start + 1} frames")
 
     # Metric-scale correction: "this mug is 10 cm tall" (its y extent), one scale for the whole track.
-    mug = next(obj for obj in tracks.values() if obj["lapose_category"] == "mug")
+    mugs = [obj for obj in tracks.values() if obj["lapose_category"] == "mug"]
+    if not mugs:
+        sys.exit("no mug track in the poses file: this example corrects a mug's height")
+    mug = mugs[0]
     cam = bio.lapose_camera(scene)
     scene.frame_set(0)
     before = bio.current_pose(mug, cam, 0)[2]
