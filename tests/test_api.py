@@ -86,8 +86,15 @@ def test_estimate_poses_structure(tiny_ckpt):
     from lapose.geometry.camera import Intrinsics
     from lapose.model.inference import Detection, PoseEstimator
 
-    torch.set_num_threads(1)
-    est = api.load_estimator(tiny_ckpt, device="cpu")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the shared 2-core machine: avoid oversubscription, restored below
+    try:
+        _check_estimate_poses(api.load_estimator(tiny_ckpt, device="cpu"), Intrinsics, Detection, PoseEstimator)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _check_estimate_poses(est, Intrinsics, Detection, PoseEstimator):
     assert isinstance(est, PoseEstimator)
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)

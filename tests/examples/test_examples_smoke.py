@@ -35,7 +35,6 @@ def test_blender_review_example(tmp_path):
     out = _run(["bash", "examples/blender_review/run.sh", "examples/sample_sequence/poses_gt.jsonl", str(tmp_path)])
     assert "size at frame 0" in out
     assert (tmp_path / "preview.blend").is_file() and (tmp_path / "addon" / "lapose_studio-0.1.0.zip").is_file()
-    sys.path.insert(0, str(REPO))
     from lapose import api
 
     frames = api.read_poses(tmp_path / "corrected_poses.jsonl")
