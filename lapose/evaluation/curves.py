@@ -20,7 +20,7 @@ from typing import Mapping
 import numpy as np
 
 from lapose.categories import CATEGORIES
-from lapose.formats.nocs_results import atomic_write_bytes
+from lapose.formats.atomic import atomic_write_bytes
 
 #: Dense thresholds of each pass (LaPose ``eval_precise=1``).  Translation in cm (abs) or d (norm).
 DENSE_IOU = [i / 100 for i in range(101)]

@@ -360,7 +360,7 @@ def _json_safe(value: Any) -> Any:
 
 def atomic_write_json(path: str | os.PathLike, data: Any) -> Path:
     """Write ``data`` as indented JSON (NaN → null) atomically (temp file in the same folder, os.replace)."""
-    from lapose.formats.nocs_results import atomic_write_bytes
+    from lapose.formats.atomic import atomic_write_bytes
 
     text = json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n"
     return atomic_write_bytes(path, text.encode("utf-8"))

@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import pickle
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -35,6 +34,7 @@ import numpy as np
 
 from ..geometry.camera import Intrinsics
 from ..geometry.nocs import decode_coord_png, encode_coord_png
+from .atomic import atomic_write_bytes, atomic_write_text
 
 #: Per-image file suffixes, in the order they are usually written.
 SUFFIXES: tuple[str, ...] = ("_color.png", "_coord.png", "_mask.png", "_depth.png", "_meta.txt", "_label.pkl")
@@ -47,8 +47,6 @@ TRAIN_LABEL_FIELDS: tuple[str, ...] = ("class_ids", "bboxes", "scales", "rotatio
                                        "instance_ids", "model_list")
 TEST_LABEL_FIELDS: tuple[str, ...] = ("size", "poses", "handle_visibility")
 CAMERA_FILE = "camera.json"
-#: Permission bits of written files (rw-r--r--, as plain ``open`` would give with the common umask).
-_FILE_MODE = 0o644
 
 
 class NocsFormatError(ValueError):
@@ -62,31 +60,6 @@ def image_files(prefix: str | os.PathLike) -> dict[str, str]:
     """Paths of the six per-image files of ``prefix``, keyed by kind (``color``, ``coord``, ...)."""
     prefix = os.fspath(prefix)
     return {suffix[1:].split(".")[0]: prefix + suffix for suffix in SUFFIXES}
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``.
-
-    A reader (or a killed writer) never sees a half-written file.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600 files; give them the usual 0644
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """UTF-8 text version of :func:`atomic_write_bytes`."""
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 # --------------------------------------------------------------------------------------

@@ -36,11 +36,12 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import uuid
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+
+from .atomic import atomic_write_bytes
 
 #: Fields every record must have.
 REQUIRED_FIELDS: tuple[str, ...] = (
@@ -249,28 +250,6 @@ def read_results(path: str | os.PathLike) -> list[dict]:
         for i, item in enumerate(items):
             records.append(validate_record(item, str(file), i if len(items) > 1 or path.is_file() else None))
     return records
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically: a temp file in the same folder, fsync, then os.replace.
-
-    The temp file is created with ``open(..., "xb")``, so the result gets the usual umask
-    permissions; on any error the temp file is removed and ``path`` is left as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
-    return path
 
 
 def _checked(records: Iterable[Mapping], source: str) -> list[dict]:

@@ -24,7 +24,6 @@ import json
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from ..categories import CATEGORIES
+from .atomic import atomic_write_text
 
 #: Version written by :func:`write_poses`; readers accept any ``1.x.y``.
 SCHEMA_VERSION = "1.0.0"
@@ -430,25 +430,6 @@ def read_poses(path: str | os.PathLike) -> list[FramePoses]:
     return sorted(frames, key=lambda f: f.frame)
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically: temp file in the same folder, fsync, os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def write_poses(path: str | os.PathLike, frames: Iterable[FramePoses | dict], overwrite: bool = True) -> Path:
     """Write frames (sorted by index) to ``path`` atomically; every line is checked first.
 
@@ -472,5 +453,5 @@ __all__ = [
     "SCHEMA_VERSION", "SCHEMA_PATH", "SOURCES", "UNCERTAINTY_STREAMS", "CATEGORIES", "PoseFormatError",
     "ModelInfo", "PoseInstance", "FramePoses", "load_schema", "record_errors", "check_record",
     "validate_with_jsonschema", "dumps_record", "loads_record", "iter_poses", "read_poses",
-    "atomic_write_text", "write_poses",
+    "write_poses",
 ]

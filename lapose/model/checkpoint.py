@@ -17,12 +17,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import torch
 
 from lapose import __version__
+from lapose.formats.atomic import atomic_write
 
 from .config import ModelConfig, ScaleNetConfig
 from .network import LaPoseNet
@@ -49,18 +49,7 @@ def architecture_id(model: LaPoseNet) -> str:
 
 
 def _atomic_save(obj: dict, path: str | os.PathLike) -> None:
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    atomic_write(path, lambda handle: torch.save(obj, handle))
 
 
 def _scale_entry(scale_net: ScaleNet) -> dict:
