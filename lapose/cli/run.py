@@ -34,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     det.add_argument("--gt-masks", action="store_true",
                      help="use the ground-truth masks of a generated (NOCS-layout) sequence as detections")
     det.add_argument("--min-score", type=float, default=None,
-                     help="drop detections below this score (default: 0 for files, 0.5 for the detector)")
+                     help="drop detections below this score (default: 0 for files and GT masks, 0.3 for the detector)")
     sc = p.add_argument_group("metric scale and smoothing")
     sc.add_argument("--object-size", action="append", metavar="CATEGORY[.AXIS]=METRES",
                     help="known size for every object of a category: box diagonal (mug=0.17) or one extent "
@@ -102,7 +102,7 @@ def config_from_args(args: argparse.Namespace):
         raise ValueError("give either --camera or --fov, not both")
     if args.smooth < 0:
         raise ValueError(f"--smooth must be >= 0 frames, got {args.smooth}")
-    min_score = args.min_score if args.min_score is not None else (0.0 if args.detections or args.gt_masks else 0.5)
+    min_score = args.min_score if args.min_score is not None else (0.0 if args.detections or args.gt_masks else 0.3)
     if not 0.0 <= min_score <= 1.0:
         raise ValueError(f"--min-score must be in [0, 1], got {min_score}")
     return RunConfig(
