@@ -1,14 +1,14 @@
 """The bundled sample with the bundled default model: poses agree with the sequence's ground truth.
 
-Tolerances come from the measured accuracy of the default model on this sample (docs/benchmarks.md,
-"Pipeline"); a random model misses them by far (median rotation error ≈ 80°, t_norm error ≈ 0.7 d),
-so this test fails if the checkpoint were untrained.  Skipped when the sample or the default model
-is not in the checkout.
+Tolerances come from the measured accuracy of the default model on this sample with its GT masks
+(docs/benchmarks.md, "Pipeline"): median rotation error 20.4°, median translation error 4.5 cm,
+median relative scale error 6.7 %.  A random ``tiny`` model measured 82°, 22 cm and 37 % on a
+generated sequence, so this test fails if the checkpoint were untrained.  Skipped when the sample
+or the default model is not in the checkout.
 """
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from lapose.cli.main import main
@@ -22,14 +22,16 @@ DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
 
 #: Measured on the sample with the default model (see docs/benchmarks.md) plus margin.
 MAX_MEDIAN_ROT_DEG = 30.0
-MAX_MEDIAN_T_NORM = 0.30
+MAX_MEDIAN_T_CM = 8.0
+MAX_MEDIAN_D_REL = 0.15
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not SAMPLE.is_dir() or DEFAULT is None, reason="bundled sample or default model missing")
 def test_sample_poses_agree_with_ground_truth(tmp_path, capsys):
     out = tmp_path / "out"
-    assert main(["run", str(SAMPLE), "--out", str(out), "--gt-masks", "--no-overlays", "--progress", "none"]) == 0
+    assert main(["run", str(SAMPLE), "--out", str(out), "--gt-masks", "--no-overlays", "--no-video", "--progress",
+                 "none", "--threads", "1"]) == 0
     capsys.readouterr()
     frames = read_poses(out / "poses.jsonl")
     assert len(frames) == len(list_frames(SAMPLE))
@@ -37,5 +39,5 @@ def test_sample_poses_agree_with_ground_truth(tmp_path, capsys):
     (tmp_path / "stats.json").write_text(json.dumps(stats))
     assert stats["instances"] == stats["predicted"] > 0
     assert stats["median_rot_deg"] <= MAX_MEDIAN_ROT_DEG, stats
-    assert stats["median_t_norm"] <= MAX_MEDIAN_T_NORM, stats
-    assert np.isfinite(stats["median_t_cm"])
+    assert stats["median_t_cm"] <= MAX_MEDIAN_T_CM, stats
+    assert stats["median_d_rel"] <= MAX_MEDIAN_D_REL, stats
