@@ -121,6 +121,11 @@ def test_load_estimator_errors(tmp_path):
     if not any(p.is_file() for p in DEFAULT_POSE_CHECKPOINTS):
         with pytest.raises(ValueError, match="no pose checkpoint given and no bundled one"):
             api.load_estimator()
+    else:  # the bundled model comes with its bundled scale net, as in `lapose run`
+        from pipeline.run.runner import DEFAULT_SCALE_CHECKPOINTS
+
+        if any(p.is_file() for p in DEFAULT_SCALE_CHECKPOINTS):
+            assert api.load_estimator().scale_net is not None
     with pytest.raises(FileNotFoundError):
         api.load_estimator(tmp_path / "missing.pt")
     bad = tmp_path / "bad.pt"
