@@ -17,7 +17,6 @@ detection pkl) are cropped with the test window (:func:`lapose.data.dataset.dete
 from __future__ import annotations
 
 import io
-import json
 import logging
 import os
 import time

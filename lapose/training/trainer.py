@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import torch
 
 from lapose.data.dataset import MixedSampler, NocsInstanceDataset, SampleConfig, SourceSpec, collate
