@@ -75,8 +75,19 @@ def main(argv: list[str] | None = None) -> int:
     estimator._prepare = _timed(estimator._prepare, timings, "crop")  # crop + resize + normalise per object
     estimator._run = _timed(estimator._run, timings, "model")          # network forward + decoding per batch
 
+    # Warm-up (lazy allocations, oneDNN kernel choice) so the timed run measures steady state.
+    from lapose.model.inference import Detection
+    from pipeline.run.runner import _to_model_detection
+
+    warm_mask = np.zeros((480, 640), bool)
+    warm_mask[200:280, 280:360] = True
+    from lapose.geometry import REAL275
+    estimator.predict([(np.zeros((480, 640, 3), np.uint8), REAL275,
+                        [Detection(1, np.array([200, 280, 280, 360]), warm_mask, 1.0)] * 4)])
+    timings.clear()
+
     cfg = RunConfig(input=seq, out=os.path.join(tmp.name, "run"), checkpoint=ckpt, gt_masks=args.detector is None,
-                    detector=args.detector, min_score=0.0 if args.detector is None else 0.5,
+                    detector=args.detector, min_score=0.0 if args.detector is None else 0.3,
                     chunk_frames=args.chunk_frames, batch_size=args.batch_size, progress="none")
     t0 = time.perf_counter()
     summary = run_pipeline(cfg, estimator=estimator)
@@ -95,13 +106,18 @@ def main(argv: list[str] | None = None) -> int:
     # Batched (as the pipeline: all objects of a chunk of frames per predict call) vs per-object calls.
     prep = prepare_run(cfg)
     dets = load_gt_detections(prep.frames) if args.detector is None else None
+    detector = None
+    if args.detector is not None:
+        from pipeline.detector import Detector
+        detector = Detector.from_checkpoint(args.detector)
     frames = []
     with FrameReader() as reader:
         for ref in prep.frames:
             rgb = reader.read(ref)
             intr = prep.camera.for_frame(ref.name, ref.index)
-            from pipeline.run.runner import _to_model_detection
-            frames.append((rgb, intr, [_to_model_detection(d) for d in dets.for_frame(ref)]))
+            found = dets.for_frame(ref) if dets is not None else \
+                [d for d in detector.detect([rgb])[0] if d.score >= cfg.min_score]
+            frames.append((rgb, intr, [_to_model_detection(d) for d in found]))
     n_obj = sum(len(f[2]) for f in frames)
     estimator.predict(frames[:1])  # warm-up
     t0 = time.perf_counter()
