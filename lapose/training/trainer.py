@@ -22,7 +22,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -139,19 +138,10 @@ def lr_factor(step: int, total_steps: int, config: OptimConfig) -> float:
 # Files
 # ------------------------------------------------------------------------------------------
 def atomic_torch_save(obj, path: str | os.PathLike) -> None:
-    """``torch.save`` to a temp file in the same folder, then ``os.replace``."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    """``torch.save`` through :func:`lapose.formats.atomic.atomic_write` (temp sibling, then ``os.replace``)."""
+    from lapose.formats.atomic import atomic_write
+
+    atomic_write(path, lambda handle: torch.save(obj, handle))
 
 
 class CsvLog:
@@ -312,7 +302,9 @@ class _Run:
             if last.exists():
                 raise FileExistsError(f"{self.out} already holds a run (last.pt); use --resume to continue it or "
                                       "choose another --out")
-        (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
+        from lapose.formats.atomic import atomic_write_json
+
+        atomic_write_json(self.out / "train_config.json", cfg.to_dict())
         fields = ["step", "epoch", "lr", *self.terms, "samples_per_s"]
         log = CsvLog(self.out / "log.csv", fields, keep_until_step=step if cfg.resume else None)
         self.net.to(self.device).train()
@@ -466,8 +458,6 @@ def _provenance(config: TrainConfig, run: _Run) -> dict:
 
 
 def _write_summary(out: str, result: TrainResult) -> None:
-    summary = dataclasses.asdict(result)
-    path = Path(out) / "summary.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, path)
+    from lapose.formats.atomic import atomic_write_json
+
+    atomic_write_json(Path(out) / "summary.json", dataclasses.asdict(result))
