@@ -14,8 +14,11 @@ from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
 
-def _default_mode() -> int:
-    # mkstemp creates 0600 files; give outputs the permissions a plain open() would.
+def default_file_mode() -> int:
+    """Permission bits a plain ``open()`` would give a new file under the current umask.
+
+    (``mkstemp`` creates 0600 files; outputs should get the usual permissions.)
+    """
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask
@@ -31,7 +34,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None]) -> 
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.chmod(tmp, _default_mode())
+        os.chmod(tmp, default_file_mode())
         with os.fdopen(fd, "wb") as handle:
             write(handle)
             handle.flush()

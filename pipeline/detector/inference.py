@@ -22,7 +22,7 @@ def save_detector_checkpoint(path: str | os.PathLike, model, config: DetectorCon
     """Save weights (float16 by default, halving the file) + config atomically."""
     import torch
 
-    from pipeline.run.manifest import atomic_write_bytes
+    from lapose.formats.atomic import atomic_write_bytes
 
     state = {k: (v.half() if half and v.is_floating_point() else v).cpu() for k, v in model.state_dict().items()}
     obj = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "lapose_version": __version__,

@@ -219,7 +219,7 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
              "epochs": cfg.epochs, "batch_size": cfg.batch_size, "image_size": cfg.image_size}
     save_detector_checkpoint(ckpt, model, model_cfg, metrics, extra)
     atomic_write_json(out / "eval.json", {"metrics": metrics, **extra})
-    from pipeline.run.manifest import atomic_write_bytes
+    from lapose.formats.atomic import atomic_write_bytes
 
     atomic_write_bytes(out / "train_log.jsonl", ("\n".join(log_lines) + "\n").encode())
     return TrainReport(str(ckpt), len(train), len(val), step, seconds, metrics)

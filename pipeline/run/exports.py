@@ -21,7 +21,7 @@ import numpy as np
 from lapose.categories import category
 from lapose.formats.poses import FramePoses
 
-from .manifest import atomic_write_bytes
+from lapose.formats.atomic import atomic_write_bytes
 
 BOP_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 BOP_EXT_HEADER = BOP_HEADER + ",size,track_id"

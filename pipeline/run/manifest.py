@@ -18,10 +18,11 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from lapose.formats.atomic import atomic_write_json as atomic_write_json_file
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "lapose-run-manifest"
@@ -36,34 +37,9 @@ class RunStateError(ValueError):
     """OUT holds something that conflicts with the requested run (message says what to do)."""
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; outputs get the usual permissions
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def atomic_write_json(path: str | os.PathLike, data: object) -> None:
-    atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode("utf-8"))
+    """The pipeline's JSON style (indent 1, sorted keys), written atomically."""
+    atomic_write_json_file(path, data, indent=1, sort_keys=True)
 
 
 def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:

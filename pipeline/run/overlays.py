@@ -16,7 +16,7 @@ import numpy as np
 from lapose.formats.poses import FramePoses, PoseInstance
 from lapose.geometry import BOX_EDGES, project, project_box
 
-from .manifest import atomic_write_bytes
+from lapose.formats.atomic import atomic_write_bytes, default_file_mode
 
 _AXIS_COLOURS_RGB = ((230, 40, 40), (40, 200, 40), (40, 90, 240))
 
@@ -119,9 +119,7 @@ def write_video(path: str | os.PathLike, image_paths: list[str | os.PathLike], f
     h, w = first.shape[:2]
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
-    from .manifest import _umask
-
-    os.chmod(tmp, 0o666 & ~_umask())
+    os.chmod(tmp, default_file_mode())
     writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
     try:
         if not writer.isOpened():

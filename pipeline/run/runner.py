@@ -27,13 +27,14 @@ import numpy as np
 
 from lapose import __version__
 from lapose.categories import CATEGORIES, category, is_symmetric
+from lapose.formats.atomic import atomic_write_bytes
 from lapose.formats.poses import FramePoses, ModelInfo, PoseFormatError, PoseInstance, check_record, write_poses
 
 from . import exports, overlays
 from .camera import CameraModel, check_size, resolve_camera
 from .detections import DetectionSet, InstanceDetection, load_detections, load_gt_detections
 from .inputs import FrameReader, FrameReadError, FrameRef, frame_size, list_frames
-from .manifest import RunManifest, atomic_write_bytes, atomic_write_json, file_sha256, prepare_output
+from .manifest import RunManifest, atomic_write_json, file_sha256, prepare_output
 from .scale import KnownSize, track_scale
 from .smoothing import smooth_track
 from .tracking import TrackerConfig, TrackInput, track_sequence

@@ -8,7 +8,8 @@ from lapose.formats.nocs_results import read_results
 from lapose.formats.poses import FramePoses, PoseInstance
 from lapose.geometry import project_box, rot_y
 from pipeline.run import exports, overlays
-from pipeline.run.manifest import RunStateError, atomic_write_bytes, prepare_output
+from lapose.formats.atomic import atomic_write_bytes
+from pipeline.run.manifest import RunStateError, prepare_output
 
 
 def _frame(index=0, n=2):
