@@ -402,9 +402,12 @@ def build_training_model(config: TrainConfig):
 
     model_cfg = ablation_config(config.ablation, config.preset) if config.ablation else preset(config.preset)
     torch.manual_seed(config.seed)
-    model = build_model(model_cfg, dino_weights=config.dino_weights, conv_weights=config.conv_weights)
+    # With --init every weight comes from the checkpoint, so "starts from random weights" would mislead.
+    model = build_model(model_cfg, dino_weights=config.dino_weights, conv_weights=config.conv_weights,
+                        announce=not config.init)
     if config.init:
         load_into(model, config.init)
+        logger.info("fine-tuning from %s", config.init)
     return model
 
 
