@@ -19,6 +19,7 @@ import numpy as np
 from mathutils import Matrix, Quaternion
 
 from ._lapose import categories as lp_categories
+from ._lapose.blender.mesh import mesh_from_triangles
 from ._lapose.formats import poses as poses_format
 from ._lapose.geometry import (Intrinsics, blender_camera_from_K, blender_camera_matrix_world,
                                cv_camera_from_blender_matrix_world, look_at_cv)
@@ -217,17 +218,7 @@ def proxy_mesh(category: str, shape: str) -> tuple[bpy.types.Mesh, np.ndarray]:
     mesh = bpy.data.meshes.get(name)
     if mesh is None:
         vertices, faces = proxy_meshes.category_mesh(category) if shape == "MESH" else proxy_meshes.unit_box()
-        mesh = bpy.data.meshes.new(name)
-        v = np.asarray(vertices, dtype=np.float32)
-        f = np.asarray(faces, dtype=np.int32)
-        mesh.vertices.add(len(v))
-        mesh.vertices.foreach_set("co", v.ravel())
-        mesh.loops.add(f.size)
-        mesh.loops.foreach_set("vertex_index", f.ravel())
-        mesh.polygons.add(len(f))
-        mesh.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
-        mesh.update(calc_edges=True)
-        mesh.validate()
+        mesh = mesh_from_triangles(bpy, name, vertices, faces, validate=True)
         mesh.materials.append(category_material(category))
         # Symmetric extents 2·max|v| about the frame origin: the generator's normalised size
         # (equal to the tight extents for shapes centred on their tight box).

@@ -284,7 +284,7 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
                 norm = float(np.linalg.norm(inst.s_norm))
                 s_unit, d_unit = inst.s_norm / norm, inst.d * norm      # unit-diagonal NOCS box
                 nocs_vertices = vertices * (s_unit / extent)           # NOCS coords of the stretched proxy
-                mesh = _mesh(f"nocs {frame} {k}", nocs_vertices, faces)
+                mesh = bio.mesh_from_triangles(bpy, f"nocs {frame} {k}", nocs_vertices, faces)
                 obj = bpy.data.objects.new(mesh.name, mesh)
                 obj["lapose_inst_id"] = float(k + 1)
                 obj.matrix_world = _cv_pose_to_world(scene, inst.R, inst.t, d_unit)
@@ -358,20 +358,6 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             os.unlink(os.path.join(tmp, name))
         os.rmdir(tmp)
     return written
-
-
-def _mesh(name, vertices, faces) -> bpy.types.Mesh:
-    mesh = bpy.data.meshes.new(name)
-    v = np.asarray(vertices, dtype=np.float32)
-    f = np.asarray(faces, dtype=np.int32)
-    mesh.vertices.add(len(v))
-    mesh.vertices.foreach_set("co", v.ravel())
-    mesh.loops.add(f.size)
-    mesh.loops.foreach_set("vertex_index", f.ravel())
-    mesh.polygons.add(len(f))
-    mesh.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
-    mesh.update(calc_edges=True)
-    return mesh
 
 
 def _cv_pose_to_world(scene, R, t, d):

@@ -2,7 +2,7 @@
 
 The staging folder ``OUT/lapose_studio/`` gets the manifest (``blender_manifest.toml``), the
 add-on code (``addon/``) and, under ``_lapose/``, copies of the numpy-only modules the add-on
-imports relatively (``lapose/geometry``, ``lapose/categories.py``, ``lapose/formats/{poses.py,
+imports relatively (``lapose/geometry``, ``lapose/categories.py``, ``lapose/blender``, ``lapose/formats/{poses.py,
 poses_schema.json, png.py, nocs_dataset.py, atomic.py}``): one source of truth, copied at build time.
 The category proxy meshes are taken from the data generator's shape library
 (``pipeline.synth.shapes``) when it is importable and stored as ``proxy_meshes.npz``.
@@ -27,7 +27,7 @@ from lapose.cli.main import CommandError
 EXTENSION_DIR = "lapose_studio"
 VENDOR_DIR = "_lapose"
 #: Files and folders of the lapose package the add-on ships (relative to the package folder).
-VENDORED = ("categories.py", "geometry", "formats/atomic.py", "formats/poses.py", "formats/poses_schema.json",
+VENDORED = ("categories.py", "geometry", "blender", "formats/atomic.py", "formats/poses.py", "formats/poses_schema.json",
             "formats/png.py", "formats/nocs_dataset.py")
 #: Top-level imports allowed in shipped code (Blender's Python has the stdlib and numpy).
 ALLOWED_IMPORTS = {"bpy", "bpy_extras", "mathutils", "numpy", "addon_utils", "__future__"}

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lapose.blender.mesh import mesh_from_triangles
 from lapose.formats import nocs_dataset as nd
 from lapose.geometry.axes import blender_camera_matrix_world, invert_rigid
 from lapose.geometry.boxes import mask_to_bbox
@@ -308,16 +309,7 @@ class Renderer:
 
     def _mesh_object(self, name: str, vertices: np.ndarray, faces: np.ndarray, material, smooth: bool):
         bpy = self.bpy
-        me = bpy.data.meshes.new(name)
-        v = np.ascontiguousarray(vertices, dtype=np.float32)
-        f = np.ascontiguousarray(faces, dtype=np.int32)
-        me.vertices.add(len(v))
-        me.vertices.foreach_set("co", v.ravel())
-        me.loops.add(f.size)
-        me.loops.foreach_set("vertex_index", f.ravel())
-        me.polygons.add(len(f))
-        me.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
-        me.update(calc_edges=True)
+        me = mesh_from_triangles(bpy, name, vertices, faces)
         if smooth:
             me.shade_smooth()
         me.materials.append(material)
