@@ -66,6 +66,14 @@ class LAPOSE_AddonPreferences(bpy.types.AddonPreferences):
 # --------------------------------------------------------------------------------------
 # Operators
 # --------------------------------------------------------------------------------------
+class _NeedsImportedPoses:
+    """Mixin: the operator is available once a LaPose poses file has been imported into the scene."""
+
+    @classmethod
+    def poll(cls, context):
+        return bio.find_root(context.scene) is not None
+
+
 class IMPORT_SCENE_OT_lapose_poses(bpy.types.Operator, ImportHelper):
     """Import LaPose poses (.jsonl): matched camera, footage background, keyframed proxies"""
 
@@ -95,7 +103,7 @@ class IMPORT_SCENE_OT_lapose_poses(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
-class LAPOSE_OT_export_poses(bpy.types.Operator, ExportHelper):
+class LAPOSE_OT_export_poses(_NeedsImportedPoses, bpy.types.Operator, ExportHelper):
     """Write the corrected poses as poses.jsonl (never over the imported file)"""
 
     bl_idname = "lapose.export_poses"
@@ -105,10 +113,6 @@ class LAPOSE_OT_export_poses(bpy.types.Operator, ExportHelper):
     filename_ext = ".jsonl"
     filter_glob: StringProperty(default="*.jsonl", options={"HIDDEN"})
     overwrite: BoolProperty(name="Overwrite", default=False, description="Replace an existing file (not the input)")
-
-    @classmethod
-    def poll(cls, context):
-        return bio.find_root(context.scene) is not None
 
     def execute(self, context):
         try:
@@ -120,7 +124,7 @@ class LAPOSE_OT_export_poses(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-class LAPOSE_OT_export_training(bpy.types.Operator):
+class LAPOSE_OT_export_training(_NeedsImportedPoses, bpy.types.Operator):
     """Render NOCS maps and masks of the reviewed proxies and write NOCS-layout training samples"""
 
     bl_idname = "lapose.export_training"
@@ -135,10 +139,6 @@ class LAPOSE_OT_export_training(bpy.types.Operator):
     sequence: StringProperty(name="Sequence", default="",
                              description="Sub-folder name of the samples (empty: the poses file's folder name)")
     proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="MESH")
-
-    @classmethod
-    def poll(cls, context):
-        return bio.find_root(context.scene) is not None
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -158,7 +158,7 @@ class LAPOSE_OT_export_training(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class LAPOSE_OT_render_preview(bpy.types.Operator):
+class LAPOSE_OT_render_preview(_NeedsImportedPoses, bpy.types.Operator):
     """Render the AR preview (proxies over the footage) with Cycles on the CPU"""
 
     bl_idname = "lapose.render_preview"
@@ -172,10 +172,6 @@ class LAPOSE_OT_render_preview(bpy.types.Operator):
     shadow_catcher: BoolProperty(name="Shadow catcher", default=False)
     frame_start: IntProperty(name="Start", default=-1, description="−1: first imported frame")
     frame_end: IntProperty(name="End", default=-1, description="−1: last imported frame")
-
-    @classmethod
-    def poll(cls, context):
-        return bio.find_root(context.scene) is not None
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
