@@ -19,9 +19,10 @@ import numpy as np
 from mathutils import Matrix, Quaternion
 
 from ._lapose import categories as lp_categories
+from ._lapose.blender.camera import apply_intrinsics as lp_apply_intrinsics
 from ._lapose.blender.mesh import mesh_from_triangles
 from ._lapose.formats import poses as poses_format
-from ._lapose.geometry import (Intrinsics, blender_camera_from_K, blender_camera_matrix_world,
+from ._lapose.geometry import (Intrinsics, blender_camera_matrix_world,
                                cv_camera_from_blender_matrix_world, look_at_cv)
 from . import proxy_meshes
 
@@ -47,19 +48,7 @@ DEFAULT_T_WORLD_CV = look_at_cv(np.zeros(3), np.array([0.0, 1.0, 0.0]), np.array
 # --------------------------------------------------------------------------------------
 def apply_intrinsics(scene: bpy.types.Scene, cam: bpy.types.Camera, intr: Intrinsics) -> None:
     """Set camera data and render settings so Blender's projection equals K exactly."""
-    p = blender_camera_from_K(intr)
-    r = scene.render
-    r.resolution_x, r.resolution_y, r.resolution_percentage = p.resolution_x, p.resolution_y, 100
-    r.pixel_aspect_x, r.pixel_aspect_y = p.pixel_aspect_x, p.pixel_aspect_y
-    cam.type, cam.lens_unit = "PERSP", "MILLIMETERS"
-    cam.sensor_fit = p.sensor_fit
-    if p.sensor_fit == "HORIZONTAL":
-        cam.sensor_width = p.sensor_size
-    else:
-        cam.sensor_height = p.sensor_size
-    cam.lens = p.lens
-    cam.shift_x, cam.shift_y = p.shift_x, p.shift_y
-    cam.clip_start, cam.clip_end = 0.01, 1000.0
+    lp_apply_intrinsics(scene.render, cam, intr, clip_end=1000.0)
 
 
 def camera_T_world_cv(cam_obj: bpy.types.Object) -> np.ndarray:

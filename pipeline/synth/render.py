@@ -23,11 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lapose.blender.camera import apply_intrinsics
 from lapose.blender.mesh import mesh_from_triangles
 from lapose.formats import nocs_dataset as nd
 from lapose.geometry.axes import blender_camera_matrix_world, invert_rigid
 from lapose.geometry.boxes import mask_to_bbox
-from lapose.geometry.camera import blender_camera_from_K
 
 from .scene import HANDLE_OFFSET, ObjectSpec, SceneSpec
 
@@ -139,22 +139,8 @@ class Renderer:
 
     def _camera(self, spec: SceneSpec) -> None:
         bpy = self.bpy
-        params = blender_camera_from_K(spec.intrinsics)
         cam_data = bpy.data.cameras.new("camera")
-        cam_data.type = "PERSP"
-        cam_data.lens_unit = "MILLIMETERS"
-        cam_data.sensor_fit = params.sensor_fit
-        if params.sensor_fit == "HORIZONTAL":
-            cam_data.sensor_width = params.sensor_size
-        else:
-            cam_data.sensor_height = params.sensor_size
-        cam_data.lens = params.lens
-        cam_data.shift_x, cam_data.shift_y = params.shift_x, params.shift_y
-        cam_data.clip_start, cam_data.clip_end = 0.01, 50.0
-        render = self.scene.render
-        render.resolution_x, render.resolution_y = params.resolution_x, params.resolution_y
-        render.resolution_percentage = 100
-        render.pixel_aspect_x, render.pixel_aspect_y = params.pixel_aspect_x, params.pixel_aspect_y
+        apply_intrinsics(self.scene.render, cam_data, spec.intrinsics, clip_end=50.0)
         cam = bpy.data.objects.new("camera", cam_data)
         self.scene.collection.objects.link(cam)
         self.scene.camera = cam
