@@ -151,7 +151,7 @@ def test_run_sequence_two_frames(tmp_path, tiny_ckpt):
     (seq / "nocs").mkdir()
     shutil.copy(SAMPLE / "camera.json", seq)
     for i in range(2):
-        shutil.copy(SAMPLE / "frames" / f"{i:06d}.png", seq / "frames")
+        shutil.copy(SAMPLE / "frames" / f"{i:06d}.jpg", seq / "frames")
         for f in (SAMPLE / "nocs").glob(f"{i:06d}_*"):
             shutil.copy(f, seq / "nocs")
     summary = api.run_sequence(seq, tmp_path / "run", ckpt=tiny_ckpt, gt_masks=True, no_overlays=True,

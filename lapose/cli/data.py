@@ -82,6 +82,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     seq.add_argument("--categories", default=None,
                      help="comma-separated categories to draw from (default: all six; different ones first)")
     seq.add_argument("--split", choices=("train", "test"), default="test", help="shape pool to draw from")
+    seq.add_argument("--frame-format", choices=("png", "jpg"), default="png",
+                     help="colour frames as lossless PNG (default) or JPEG (about a third of the size)")
+    seq.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100 of --frame-format jpg")
     _add_render_options(seq, "balanced")
     seq.set_defaults(func=run_sequence)
 
@@ -181,6 +184,7 @@ def run_sequence(args) -> int:
     config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,
                             objects=args.objects, split=args.split, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,
+                            frame_format=args.frame_format, jpeg_quality=args.jpeg_quality,
                             progress=not args.no_progress)
     summary = render_sequence(config)
     print(json.dumps(summary))

@@ -258,7 +258,7 @@ def load_frame(source: NocsSource, image: int) -> Frame:
     """
     prefix = source.prefixes[image]
     files = nd.image_files(prefix)
-    rgb = nd.read_color(files["color"])
+    rgb = nd.read_color(nd.color_file(prefix))
     nocs = nd.read_coord(files["coord"]).astype(np.float32)
     mask = nd.read_mask(files["mask"])
     if (rgb.shape[1], rgb.shape[0]) != (source.intrinsics.width, source.intrinsics.height):

@@ -92,7 +92,7 @@ def detections_by_image(records: list[dict], prefixes: list[str], root: str) -> 
     out: dict[int, dict] = {}
     for rec in records:
         path = _match_key(rec["image_path"])
-        for suffix in ("_color.png", "_color"):
+        for suffix in ("_color.png", "_color.jpg", "_color"):
             if path.endswith(suffix):
                 path = path[: -len(suffix)]
         parts = path.split("/")

@@ -5,7 +5,9 @@ Documented in ``docs/data_generator.md``.  A dataset root holds::
     camera.json                     {"K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "width": W, "height": H}
     train_list.txt / test_list.txt  one image prefix per line, relative to the root (``train/00000/0003``)
     obj_models/mug_meta.pkl         (optional) model → [T0 (3,), s0], the SPD mug re-centring
-    <prefix>_color.png              RGB, 8 bit (stored BGR on disk, as cv2 writes it)
+    <prefix>_color.png              RGB, 8 bit (stored BGR on disk, as cv2 writes it); readers also accept
+                                    ``<prefix>_color.jpg`` when there is no PNG (our JPEG sequences:
+                                    :func:`color_file`); the NOCS datasets themselves always use PNG
     <prefix>_coord.png              NOCS + 0.5 in RGB, z flipped (blue = 0.5 − z), 8 bit
     <prefix>_mask.png               instance id per pixel, 255 = background (1 or 3 channels; channel 2 is read)
     <prefix>_depth.png              z-depth: uint16 millimetres (REAL style; 0 = no depth), or the CAMERA
@@ -38,6 +40,8 @@ from .atomic import atomic_write_bytes, atomic_write_text
 
 #: Per-image file suffixes, in the order they are usually written.
 SUFFIXES: tuple[str, ...] = ("_color.png", "_coord.png", "_mask.png", "_depth.png", "_meta.txt", "_label.pkl")
+#: Colour file suffixes readers accept, in order of preference (JPEG: compact sequences, e.g. the bundled sample).
+COLOR_SUFFIXES: tuple[str, ...] = ("_color.png", "_color.jpg")
 #: Mask value of pixels that belong to no instance.
 BACKGROUND_ID = 255
 #: Pickle protocol of label files (fixed so that labels are byte-identical across runs).
@@ -60,6 +64,19 @@ def image_files(prefix: str | os.PathLike) -> dict[str, str]:
     """Paths of the six per-image files of ``prefix``, keyed by kind (``color``, ``coord``, ...)."""
     prefix = os.fspath(prefix)
     return {suffix[1:].split(".")[0]: prefix + suffix for suffix in SUFFIXES}
+
+
+def color_file(prefix: str | os.PathLike) -> str:
+    """The colour image of ``prefix`` to read: ``_color.png``, else an existing ``_color.jpg``.
+
+    Writers use :func:`image_files` (always PNG); when neither file exists the PNG path is
+    returned, so a reader's error names the file the NOCS layout expects.
+    """
+    prefix = os.fspath(prefix)
+    for suffix in COLOR_SUFFIXES:
+        if os.path.exists(prefix + suffix):
+            return prefix + suffix
+    return prefix + COLOR_SUFFIXES[0]
 
 
 # --------------------------------------------------------------------------------------
@@ -394,7 +411,7 @@ def load_image(prefix: str | os.PathLike, with_depth: bool = True, with_label: b
     files = image_files(prefix)
     depth = read_depth(files["depth"]) if with_depth and os.path.exists(files["depth"]) else None
     label = read_label(files["label"]) if with_label and os.path.exists(files["label"]) else None
-    return NocsImage(os.fspath(prefix), read_color(files["color"]), read_coord(files["coord"]),
+    return NocsImage(os.fspath(prefix), read_color(color_file(prefix)), read_coord(files["coord"]),
                      read_mask(files["mask"]), depth, read_meta(files["meta"]), label)
 
 

@@ -1,6 +1,6 @@
 """Training samples for the detector from a NOCS-layout dataset (``lapose data generate`` output).
 
-Each image prefix gives ``<prefix>_color.png`` (RGB), ``<prefix>_mask.png`` (instance id per
+Each image prefix gives ``<prefix>_color.png`` (RGB; or ``_color.jpg``, see ``nd.color_file``), ``<prefix>_mask.png`` (instance id per
 pixel, 255 = background) and ``<prefix>_meta.txt`` (``inst_id cls_id ...``; cls_id 0 =
 distractor, not a target).  Targets are in torchvision's detection format.
 """
@@ -15,15 +15,17 @@ from lapose.formats import nocs_dataset as nd
 
 
 def find_prefixes(root: str | os.PathLike) -> list[str]:
-    """Every ``*_color.png`` prefix under ``root`` that also has a mask and a meta file, sorted."""
+    """Every ``*_color.png`` (or ``*_color.jpg``) prefix under ``root`` with a mask and a meta file, sorted."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"detector training data {root} does not exist")
-    out = []
-    for color in sorted(root.rglob("*_color.png")):
-        prefix = str(color)[: -len("_color.png")]
-        if os.path.exists(prefix + "_mask.png") and os.path.exists(prefix + "_meta.txt"):
-            out.append(prefix)
+    found = set()
+    for suffix in nd.COLOR_SUFFIXES:
+        for color in root.rglob("*" + suffix):
+            prefix = str(color)[: -len(suffix)]
+            if os.path.exists(prefix + "_mask.png") and os.path.exists(prefix + "_meta.txt"):
+                found.add(prefix)
+    out = sorted(found)
     if not out:
         raise ValueError(f"{root} holds no NOCS-layout images (<id>_color.png with _mask.png and _meta.txt)")
     return out
@@ -31,7 +33,7 @@ def find_prefixes(root: str | os.PathLike) -> list[str]:
 
 def load_targets(prefix: str) -> tuple[np.ndarray, list[tuple[int, np.ndarray]]]:
     """(RGB uint8 image, [(NOCS class id, bool mask), ...]) of one prefix; distractors and empty masks skipped."""
-    rgb = nd.read_color(prefix + "_color.png")
+    rgb = nd.read_color(nd.color_file(prefix))
     mask = nd.read_mask(prefix + "_mask.png")
     instances = []
     for row in nd.read_meta(prefix + "_meta.txt"):

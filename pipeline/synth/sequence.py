@@ -3,9 +3,10 @@
 Output folder (docs/data_generator.md)::
 
     camera.json              {"K", "width", "height"} (the pipeline's input format)
-    frames/000000.png ...    colour frames, six-digit frame index
+    frames/000000.png ...    colour frames, six-digit frame index (``.jpg`` with ``frame_format="jpg"``)
     nocs/000000_{coord,mask,depth}.png, _meta.txt, _label.pkl
-    nocs/000000_color.png    relative symlink to ../frames/000000.png (a copy where symlinks fail)
+    nocs/000000_color.png    relative symlink to ../frames/000000.png (a copy where symlinks fail);
+                             ``_color.jpg`` → ../frames/000000.jpg for JPEG frames
     test_list.txt            NOCS list file (``nocs/000000`` ...), so the folder is a NOCS dataset root
     poses_gt.jsonl           per-frame ground-truth 9DoF poses (lapose.formats.poses, source "gt")
     sequence.json            the static scene: world poses of objects, camera-to-world per frame
@@ -30,6 +31,8 @@ from .render import RenderConfig
 from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, sample_scene
 
 RECORD_NAME = "sequence"
+#: Frame formats of ``--frame-format`` and their file extensions.
+FRAME_FORMATS = {"png": ".png", "jpg": ".jpg"}
 
 
 @dataclass(frozen=True)
@@ -50,6 +53,10 @@ class SequenceConfig:
     pool_size: int = 0
     library_seed: int = 0
     symlink_color: bool = True
+    #: Colour frame files: "png" (lossless) or "jpg" (about a third of the size; the bundled sample).
+    frame_format: str = "png"
+    #: JPEG quality (1..100) of ``frame_format="jpg"``.
+    jpeg_quality: int = 95
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -65,6 +72,14 @@ class SequenceConfig:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
         if not 0.0 <= self.sweep_deg <= 360.0:
             raise ValueError(f"--sweep must be in [0, 360] degrees, got {self.sweep_deg}")
+        if self.frame_format not in FRAME_FORMATS:
+            raise ValueError(f"--frame-format must be png or jpg, got {self.frame_format!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"--jpeg-quality must be in 1..100, got {self.jpeg_quality}")
+
+    @property
+    def frame_extension(self) -> str:
+        return FRAME_FORMATS[self.frame_format]
 
 
 def _smooth_noise(rng: np.random.Generator, s: np.ndarray, amplitude: float, waves: int = 3) -> np.ndarray:
@@ -133,24 +148,46 @@ def _worker_render(config: SequenceConfig, frames: list[int]) -> list[dict]:
         start = time.perf_counter()
         name = frame_name(frame)
         prefix = os.path.join(config.out, "nocs", name)
-        frame_path = os.path.join(config.out, "frames", name + ".png")
-        record = renderer.render_to_prefix(prefix, path[frame], extra_files={"frame": frame_path},
-                                           cycles_seed=frame)
+        frame_file = name + config.frame_extension
+        frame_path = os.path.join(config.out, "frames", frame_file)
+        png_frame = config.frame_format == "png"
+        record = renderer.render_to_prefix(prefix, path[frame], extra_files={"frame": frame_path} if png_frame
+                                           else None, cycles_seed=frame)
         color = nd.image_files(prefix)["color"]
+        if not png_frame:
+            _write_jpeg_frame(color, frame_path, config.jpeg_quality)
+            os.unlink(color)  # the NOCS colour becomes <prefix>_color.jpg, the same pixels as the frame
+            color = prefix + "_color.jpg"
+            with open(frame_path, "rb") as src:
+                nd.atomic_write_bytes(color, src.read())
         if config.symlink_color:
             try:
                 tmp = color + ".lnk"
                 if os.path.lexists(tmp):
                     os.unlink(tmp)
-                os.symlink(os.path.join("..", "frames", name + ".png"), tmp)
+                os.symlink(os.path.join("..", "frames", frame_file), tmp)
                 os.replace(tmp, color)
             except OSError:
                 pass  # keep the copy
-        record.update({"index": frame, "prefix": f"nocs/{name}", "frame": f"frames/{name}.png",
+        record.update({"index": frame, "prefix": f"nocs/{name}", "frame": f"frames/{frame_file}",
                        "seconds": {**record["seconds"], "total": round(time.perf_counter() - start, 4)}})
         _append_record(config.out, RECORD_NAME, record)
         records.append(record)
     return records
+
+
+def _write_jpeg_frame(png_path: str, jpeg_path: str, quality: int) -> None:
+    """Re-encode the rendered colour PNG as a JPEG frame (atomically)."""
+    import cv2  # noqa: PLC0415
+
+    bgr = cv2.imread(png_path, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise RuntimeError(f"the renderer wrote no readable colour image to {png_path}")
+    ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode {jpeg_path}")
+    os.makedirs(os.path.dirname(jpeg_path), exist_ok=True)
+    nd.atomic_write_bytes(jpeg_path, data.tobytes())
 
 
 def render_sequence(config: SequenceConfig) -> dict:
@@ -166,6 +203,8 @@ def render_sequence(config: SequenceConfig) -> dict:
                 "objects": config.objects, "split": config.split, "intrinsics": config.scene.intrinsics.to_dict(),
                 "categories": list(config.scene.categories),
                 "render": {k: v for k, v in dataclasses.asdict(config.render).items() if k != "threads"}}
+    if config.frame_format != "png":  # PNG sequences keep the settings record of earlier versions
+        settings.update(frame_format=config.frame_format, jpeg_quality=config.jpeg_quality)
     settings_path = os.path.join(config.out, PROGRESS_DIR, f"{RECORD_NAME}.config.json")
     if os.path.exists(settings_path):
         with open(settings_path, encoding="utf-8") as handle:
@@ -225,7 +264,7 @@ def finalise_sequence(config: SequenceConfig, spec: SceneSpec, path: list[np.nda
                 source="gt", bbox=label["bboxes"][k].astype(np.float64),
                 handle_visible=bool(label["handle_visibility"][k]) if cls_id == 6 else None,
                 extra={"model": label["model_list"][k]}))
-        pose_frames.append(FramePoses(f, f"frames/{frame_name(f)}.png", K, spec.intrinsics.width,
+        pose_frames.append(FramePoses(f, f"frames/{frame_name(f)}{config.frame_extension}", K, spec.intrinsics.width,
                                       spec.intrinsics.height, instances))
     write_poses(os.path.join(config.out, "poses_gt.jsonl"), pose_frames)
     scene = {

@@ -1,8 +1,8 @@
 """The bundled sample with the bundled default model: poses agree with the sequence's ground truth.
 
 Tolerances come from the measured accuracy of the default model on this sample with its GT masks
-(docs/benchmarks.md, "Pipeline"): median rotation error 20.4°, median translation error 4.5 cm,
-median relative scale error 6.7 %.  A random ``tiny`` model measured 82°, 22 cm and 37 % on a
+(docs/benchmarks.md, "Pipeline"): median rotation error 20.4°, median translation error 5.0 cm,
+median relative scale error 6.4 % (JPEG frames).  A random ``tiny`` model measured 82°, 22 cm and 37 % on a
 generated sequence, so this test fails if the checkpoint were untrained.  Skipped when the sample
 or the default model is not in the checkout.
 """

@@ -98,3 +98,30 @@ def test_sequence_end_to_end(tmp_path):
     assert render_sequence(config)["rendered_now"] == 0
     with pytest.raises(ValueError, match="other settings"):
         render_sequence(SequenceConfig(**{**config.__dict__, "seed": 5}))
+
+
+def test_jpeg_sequence_frames_and_nocs_colour(tmp_path):
+    from lapose.formats.poses import read_poses
+    from pipeline.detector.data import find_prefixes, load_targets
+    from pipeline.synth.sequence import SequenceConfig, render_sequence
+
+    out = tmp_path / "seq"
+    config = SequenceConfig(out=str(out), frames=2, seed=4, objects=2, workers=1, threads_per_worker=1,
+                            render=RenderConfig(samples=1, denoise=False, min_label_pixels=16),
+                            scene=SceneConfig(intrinsics=SMALL_CAMERA, max_distractors=0), progress=False,
+                            frame_format="jpg", jpeg_quality=90)
+    assert render_sequence(config)["frames_completed"] == 2
+    assert sorted(os.listdir(out / "frames")) == ["000000.jpg", "000001.jpg"]
+    assert not list((out / "nocs").glob("*_color.png"))
+    assert (out / "frames" / "000000.jpg").read_bytes()[:2] == b"\xff\xd8"  # a JPEG stream
+    frames = read_poses(out / "poses_gt.jsonl")
+    assert [f.image for f in frames] == ["frames/000000.jpg", "frames/000001.jpg"]
+    image = nd.load_image(out / "nocs" / "000001")  # readers take <prefix>_color.jpg when there is no PNG
+    np.testing.assert_array_equal(image.color, nd.read_color(out / "frames" / "000001.jpg"))
+    assert image.color.shape == (SMALL_CAMERA.height, SMALL_CAMERA.width, 3)
+    assert find_prefixes(out / "nocs") == [str(out / "nocs" / "000000"), str(out / "nocs" / "000001")]
+    assert load_targets(str(out / "nocs" / "000000"))[1]
+    with pytest.raises(ValueError, match="frame_format"):  # a PNG run may not resume a JPEG sequence
+        render_sequence(SequenceConfig(**{**config.__dict__, "frame_format": "png"}))
+    with pytest.raises(ValueError, match="jpeg-quality"):
+        SequenceConfig(out=str(out), frames=2, frame_format="jpg", jpeg_quality=0)
