@@ -27,8 +27,6 @@ import numpy as np
 
 logger = logging.getLogger("lapose.evaluation")
 
-#: Lower bound applied to the scale net's diagonal d (metres) before building NOCS poses.
-MIN_DIAGONAL_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -112,6 +110,7 @@ def _forward(model, scale_net, batch: dict, device) -> dict:
 
     from lapose.categories import mean_diagonal
     from lapose.model.decoding import decode_pose, normalise_size
+    from lapose.model.scale_net import MIN_DIAGONAL_M
 
     cfg = model.config
     b = {k: v.to(device) for k, v in batch.items()}
@@ -122,7 +121,6 @@ def _forward(model, scale_net, batch: dict, device) -> dict:
     if cfg.scale_agnostic:
         s_norm = normalise_size(out["size"])
         if scale_net is not None:
-            # An untrained or poor scale net can regress d <= 0; a NOCS pose needs s > 0.
             d = scale_net(b["scale_crop"], b["scale_full"], b["cat_index"], b["box_wh"]).clamp_min(MIN_DIAGONAL_M)
         else:
             d = torch.as_tensor([mean_diagonal(int(c) + 1) for c in b["cat_index"].tolist()], device=device)

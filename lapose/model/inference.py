@@ -28,7 +28,7 @@ from .checkpoint import load_checkpoint, load_scale_checkpoint, save_checkpoint,
 from .config import ModelConfig
 from .decoding import decode_pose, normalise_size
 from .network import LaPoseNet, build_model
-from .scale_net import ScaleNet
+from .scale_net import MIN_DIAGONAL_M, ScaleNet
 
 __all__ = ["Detection", "PoseResult", "PoseEstimator", "build_model", "save_checkpoint",
            "write_random_checkpoint", "resolve_device"]
@@ -212,11 +212,11 @@ class PoseEstimator:
             t_norm, s_norm = t_dec, normalise_size(out["size"])
             if self.scale_net is not None:
                 full = torch.as_tensor(np.stack([full_cache[it["frame"]] for it in chunk]), device=dev)
-                d = self.scale_net(stack("scale_crop"), full, cat, wh)
+                d = self.scale_net(stack("scale_crop"), full, cat, wh).clamp_min(MIN_DIAGONAL_M)
             else:
                 d = torch.as_tensor([mean_diagonal(int(c) + 1) for c in cat.tolist()], device=dev)
         else:  # ablation B: the network predicts metric translation and size directly
-            d = out["size"].norm(dim=1)
+            d = out["size"].norm(dim=1).clamp_min(MIN_DIAGONAL_M)
             t_norm, s_norm = t_dec / d[:, None], out["size"] / d[:, None]
         mask = stack("mask")
         unc: dict[str, np.ndarray] = {}

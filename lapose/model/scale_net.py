@@ -13,6 +13,10 @@ from lapose.categories import NUM_CATEGORIES, mean_size_table
 
 from .config import ScaleNetConfig
 
+#: Lower bound (metres) applied to a predicted box diagonal before it scales t/d and size/d:
+#: an untrained or confused scale net can output d <= 0, which would flip or collapse the pose.
+MIN_DIAGONAL_M = 0.01
+
 
 class ScaleNet(nn.Module):
     """Inputs: ``crop`` B×3×S×S, ``full`` B×3×S×S (ImageNet-normalised), ``cat_index`` B

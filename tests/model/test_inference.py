@@ -76,3 +76,23 @@ def test_cuda_device_without_gpu_is_a_clear_error(tiny_ckpt):
         pytest.skip("a GPU is visible")
     with pytest.raises(ValueError, match="no CUDA GPU"):
         PoseEstimator.from_checkpoint(tiny_ckpt, device="cuda")
+
+
+def test_non_positive_scale_net_output_is_clamped(tiny_ckpt):
+    import torch
+
+    from lapose.model.scale_net import MIN_DIAGONAL_M
+
+    est = PoseEstimator.from_checkpoint(tiny_ckpt)
+
+    class NegativeScale(torch.nn.Module):  # stands in for a confused scale net
+        cfg = est.scale_net.cfg
+
+        def forward(self, crop, full, cat, wh):
+            return -0.5 * torch.ones(crop.shape[0])
+
+    est.scale_net = NegativeScale()
+    res = est.predict([(_frame(), REAL275, [_det(1, 100, 150, 200, 300)])])[0][0]
+    assert res.d == pytest.approx(MIN_DIAGONAL_M)
+    np.testing.assert_allclose(res.t, res.t_norm * MIN_DIAGONAL_M, rtol=1e-6)
+    assert res.t_norm[2] * res.t[2] > 0  # the object stays in front of the camera
