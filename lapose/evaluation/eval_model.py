@@ -57,7 +57,7 @@ def read_detections(path: str | os.PathLike) -> list[dict]:
 
     Read with the restricted unpickler of :mod:`lapose.formats.nocs_results` (no code runs).
     """
-    from lapose.formats.nocs_results import _load_pickle
+    from lapose.formats.nocs_results import load_results_pickle
 
     path = Path(path)
     if not path.exists():
@@ -67,7 +67,7 @@ def read_detections(path: str | os.PathLike) -> list[dict]:
         raise ValueError(f"{path}: no results_*.pkl detection files in this folder")
     records = []
     for file in files:
-        obj = _load_pickle(file)
+        obj = load_results_pickle(file)
         items = [obj] if isinstance(obj, dict) else list(obj)
         for i, rec in enumerate(items):
             for key in ("pred_class_ids", "pred_bboxes", "pred_scores", "pred_masks", "image_path"):

@@ -76,8 +76,13 @@ class _RestrictedUnpickler(pickle.Unpickler):
             "and numpy arrays")
 
 
-def _load_pickle(path: Path) -> Any:
-    data = path.read_bytes()
+def load_results_pickle(path: Path) -> Any:
+    """Unpickle a NOCS results/detections file safely (dicts, lists, strings, numpy arrays only).
+
+    Python-2 pickles (the official files) are read with latin-1.  Raises
+    :class:`ResultsFormatError` naming the file when it is not such a pickle.
+    """
+    data = Path(path).read_bytes()
     try:
         try:
             return _RestrictedUnpickler(io.BytesIO(data)).load()
@@ -246,7 +251,7 @@ def read_results(path: str | os.PathLike) -> list[dict]:
         files = [path]
     records: list[dict] = []
     for file in files:
-        items = _records_in(_load_pickle(file), file)
+        items = _records_in(load_results_pickle(file), file)
         for i, item in enumerate(items):
             records.append(validate_record(item, str(file), i if len(items) > 1 or path.is_file() else None))
     return records

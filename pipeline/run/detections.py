@@ -348,10 +348,10 @@ def _read_pkl(path: str):
     """Unpickle with the NOCS results module's restricted unpickler (plain containers + numpy only)."""
     from pathlib import Path
 
-    from lapose.formats.nocs_results import _load_pickle
+    from lapose.formats.nocs_results import load_results_pickle
 
     try:
-        return _load_pickle(Path(path))
+        return load_results_pickle(Path(path))
     except ValueError as exc:
         raise DetectionsFormatError(str(exc)) from exc
 
