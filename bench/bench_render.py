@@ -18,6 +18,7 @@ PSNR against a high-sample reference (``--reference-samples``, denoised).
 
     .venv/bin/python bench/bench_render.py --images 32 --workers 2 --quality-preset balanced
     .venv/bin/python bench/bench_render.py --images 16 --quality-preset fast --quality
+    .venv/bin/python bench/bench_render.py --images 48 --workers 2 --quality-preset fast --pin both
 
 The machine load (1-minute load average) before and after is printed: on a shared machine
 the figures are lower bounds.
@@ -57,14 +58,15 @@ def contact_sheet(paths: list[str], out_path: str, columns: int = 4, tile=(320, 
     cv2.imwrite(out_path, np.concatenate(rows, axis=0))
 
 
-def throughput(args) -> dict:
+def throughput(args, pin: bool = True) -> dict:
     out = os.path.join(args.out, "dataset")
     if os.path.exists(out):
         shutil.rmtree(out)
     render = render_preset(args.quality_preset, samples=args.samples, denoise=not args.no_denoise,
                            denoiser_quality=args.denoiser_quality)
     config = GenerateConfig(out=out, images=args.images, seed=args.seed, workers=args.workers,
-                            threads_per_worker=args.threads, render=render, scene=SceneConfig(), progress=True)
+                            threads_per_worker=args.threads, render=render, scene=SceneConfig(), progress=True,
+                            pin_workers=pin)
     load_before = os.getloadavg()[0]
     usage_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
@@ -83,7 +85,7 @@ def throughput(args) -> dict:
     contact_sheet([nd.image_files(os.path.join(out, image_prefix("train", i)))["color"]
                    for i in range(min(16, args.images))], sheet)
     return {"images": args.images, "workers": args.workers, "threads_per_worker": args.threads or
-            max(1, (os.cpu_count() or 1) // args.workers), "preset": args.quality_preset,
+            max(1, (os.cpu_count() or 1) // args.workers), "pinned_workers": pin, "preset": args.quality_preset,
             "render": {k: v for k, v in dataclasses.asdict(render).items() if k != "threads"}, "wall_s": round(wall, 2),
             "wall_img_per_s": round(args.images / wall, 3), "steady_img_per_s": round(steady, 3),
             "median_stage_s": {k: round(v, 3) for k, v in stages.items()}, "cpu_count": os.cpu_count(),
@@ -138,6 +140,9 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=0, help="Cycles threads per worker (0: cores / workers)")
     parser.add_argument("--quality-preset", default="balanced", choices=("fast", "balanced", "high"))
+    parser.add_argument("--pin", default="on", choices=("on", "off", "both"),
+                        help="pin worker processes to their own cores (the generator's default), not, or "
+                             "measure both side by side")
     parser.add_argument("--samples", type=int, default=None, help="overrides the preset")
     parser.add_argument("--no-denoise", action="store_true")
     parser.add_argument("--denoiser-quality", default=None, choices=("HIGH", "BALANCED", "FAST"))
@@ -148,7 +153,13 @@ def main() -> int:
     parser.add_argument("--reference-samples", type=int, default=64)
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    result = {"throughput": throughput(args)}
+    if args.pin == "both":  # side by side in one run: unpinned first, then pinned
+        unpinned, pinned = throughput(args, pin=False), throughput(args, pin=True)
+        result = {"throughput": pinned, "throughput_unpinned": unpinned,
+                  "pinned_over_unpinned": {k: round(pinned[k] / unpinned[k], 3)
+                                           for k in ("wall_img_per_s", "steady_img_per_s")}}
+    else:
+        result = {"throughput": throughput(args, pin=args.pin == "on")}
     if args.quality:
         result["quality"] = quality(args)
     print(json.dumps(result, indent=2))

@@ -68,6 +68,8 @@ class GenerateConfig:
     meshes: str | None = None
     #: Stop after rendering this many new images (None = all); the run can be resumed.
     limit: int | None = None
+    #: Pin each worker process to its own cores when workers × threads fits (see ``worker_core_sets``).
+    pin_workers: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -172,6 +174,8 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
         record["index"] = index
         record["seconds"]["total"] = round(time.perf_counter() - start, 4)
         record["finished_at"] = round(time.time(), 3)
+        if hasattr(os, "sched_getaffinity"):  # which cores rendered it (worker pinning, for the benchmark)
+            record["cpus"] = sorted(os.sched_getaffinity(0))
         _append_record(config.out, config.split, record)
         records.append(record)
     return records
@@ -190,16 +194,41 @@ def draw_scene(config: GenerateConfig, library: ShapeLibrary, index: int, attemp
                          f"or another camera")
 
 
-def _quiet_worker_init() -> None:
+def _quiet_worker_init(counter=None, core_sets: list[list[int]] | None = None) -> None:
     """Prepare a spawned worker before it imports bpy.
 
     * A parent that imported bpy itself passes on Blender's ``scripts/modules`` path, where a
       ``bpy`` package that needs Blender's built-in ``_bpy`` would shadow the bpy wheel: drop it.
     * Keep Blender's per-render chatter off the parent's terminal (Blender writes to fd 1).
+    * With ``core_sets``, pin this worker to the next set of cores (see :func:`worker_core_sets`).
     """
     sys.path[:] = [p for p in sys.path if not re.search(r"[\\/]bpy[\\/]\d+\.\d+[\\/]scripts", p)]
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
+    if counter is not None and core_sets:
+        with counter.get_lock():
+            slot = counter.value
+            counter.value += 1
+        try:
+            os.sched_setaffinity(0, core_sets[slot % len(core_sets)])
+        except OSError:
+            pass  # a container that forbids it: run unpinned
+
+
+def worker_core_sets(workers: int, threads: int) -> list[list[int]] | None:
+    """Disjoint CPU sets, one per worker, when ``workers × threads`` fits the cores this process may use.
+
+    Why: a Cycles process rendering with ``threads`` threads keeps one more thread busy-waiting;
+    unpinned, those spinners take CPU from the other workers' render threads.  Pinned, each
+    worker's spinner only competes with its own threads (docs/benchmarks.md, "Data generator").
+    Returns None (no pinning) for one worker, when the cores do not divide, or off Linux.
+    """
+    if workers < 2 or not hasattr(os, "sched_getaffinity"):
+        return None
+    cores = sorted(os.sched_getaffinity(0))
+    if workers * threads > len(cores):
+        return None
+    return [cores[k * threads:(k + 1) * threads] for k in range(workers)]
 
 
 # --------------------------------------------------------------------------------------
@@ -374,7 +403,10 @@ def run_workers(function, config, chunks: list[list[int]], workers: int, out: st
             if on_progress:
                 on_progress(records[index])
 
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_quiet_worker_init) as pool:
+    context = mp.get_context("spawn")
+    core_sets = worker_core_sets(workers, config.render.threads) if getattr(config, "pin_workers", True) else None
+    with cf.ProcessPoolExecutor(workers, mp_context=context, initializer=_quiet_worker_init,
+                                initargs=(context.Value("i", 0), core_sets)) as pool:
         pending = {pool.submit(function, config, chunk) for chunk in chunks}
         try:
             while pending:

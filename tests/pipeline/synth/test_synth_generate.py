@@ -96,7 +96,11 @@ def test_resume_is_deterministic_and_complete(small_dataset, tmp_path):
     root, config = small_dataset
     out = tmp_path / "resumed"
     generate(small_config(out, images=config.images, workers=2, limit=2))
-    assert len(read_records(str(out), "train")) == 2
+    first = read_records(str(out), "train")
+    assert len(first) == 2
+    if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) >= 2:
+        # Two one-thread workers are pinned to different single cores.
+        assert all(len(r["cpus"]) == 1 for r in first.values())
     # Debris of a killed run: a half-written line in the record and a truncated file of image 2.
     record = next((out / PROGRESS_DIR).glob("train.*.jsonl"))
     with open(record, "a") as handle:

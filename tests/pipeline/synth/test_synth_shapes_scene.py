@@ -114,3 +114,16 @@ def test_camera_paths_are_smooth_and_keep_objects_in_view(path):
     assert all(boxes_in_view(spec.objects, T, SMALL_CAMERA, 0.0) for T in poses)
     spec2, poses2 = build_scene(config)
     np.testing.assert_array_equal(poses[7], poses2[7])
+
+
+def test_worker_core_sets_are_disjoint_and_only_when_they_fit(monkeypatch):
+    import os
+
+    from pipeline.synth.generate import worker_core_sets
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    assert worker_core_sets(2, 1) == [[0], [1]]
+    assert worker_core_sets(2, 2) == [[0, 1], [2, 3]]
+    assert worker_core_sets(4, 1) == [[0], [1], [2], [3]]
+    assert worker_core_sets(3, 2) is None  # 6 threads do not fit 4 cores: leave scheduling to the OS
+    assert worker_core_sets(1, 4) is None  # one worker has nothing to compete with
