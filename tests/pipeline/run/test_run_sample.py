@@ -1,9 +1,10 @@
 """The bundled sample with the bundled default model: poses agree with the sequence's ground truth.
 
 Tolerances come from the measured accuracy of the default model on this sample with its GT masks
-(docs/benchmarks.md, "Pipeline"): median rotation error 20.4°, median translation error 5.0 cm,
-median relative scale error 6.4 % (JPEG frames).  A random ``tiny`` model measured 82°, 22 cm and 37 % on a
-generated sequence, so this test fails if the checkpoint were untrained.  Skipped when the sample
+(docs/benchmarks.md, "Pipeline"): median rotation error 13.2°, translation error 9.5 cm,
+‖t/d error‖ 0.32 and relative scale error 7.7 %.  A random ``tiny`` model measured 82°, 22 cm, 0.74
+and 37 % on a generated sequence, so this test fails if the checkpoint were untrained.
+Skipped when the sample
 or the default model is not in the checkout.
 """
 import json
@@ -21,8 +22,9 @@ SAMPLE = Path(__file__).resolve().parents[3] / "examples" / "sample_sequence"
 DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
 
 #: Measured on the sample with the default model (see docs/benchmarks.md) plus margin.
-MAX_MEDIAN_ROT_DEG = 30.0
-MAX_MEDIAN_T_CM = 8.0
+MAX_MEDIAN_ROT_DEG = 20.0
+MAX_MEDIAN_T_CM = 14.0
+MAX_MEDIAN_T_NORM = 0.5
 MAX_MEDIAN_D_REL = 0.15
 
 
@@ -40,4 +42,5 @@ def test_sample_poses_agree_with_ground_truth(tmp_path, capsys):
     assert stats["instances"] == stats["predicted"] > 0
     assert stats["median_rot_deg"] <= MAX_MEDIAN_ROT_DEG, stats
     assert stats["median_t_cm"] <= MAX_MEDIAN_T_CM, stats
+    assert stats["median_t_norm"] <= MAX_MEDIAN_T_NORM, stats
     assert stats["median_d_rel"] <= MAX_MEDIAN_D_REL, stats
