@@ -28,7 +28,6 @@ import numpy as np
 logger = logging.getLogger("lapose.evaluation")
 
 
-
 @dataclass(frozen=True)
 class EvalConfig:
     """One evaluation.  ``detections``: ``"gt"`` or a detection pkl file/folder (NOCS results layout
@@ -83,6 +82,8 @@ def _match_key(text: str) -> str:
 
 def detections_by_image(records: list[dict], prefixes: list[str], root: str) -> dict[int, dict]:
     """Map test-image numbers to detection records by their ``image_path`` (matched on the path suffix)."""
+    from lapose.formats.nocs_dataset import COLOR_SUFFIXES
+
     keys = {}
     for i, prefix in enumerate(prefixes):
         rel = os.path.relpath(prefix, root)
@@ -90,7 +91,7 @@ def detections_by_image(records: list[dict], prefixes: list[str], root: str) -> 
     out: dict[int, dict] = {}
     for rec in records:
         path = _match_key(rec["image_path"])
-        for suffix in ("_color.png", "_color.jpg", "_color"):
+        for suffix in (*COLOR_SUFFIXES, "_color"):
             if path.endswith(suffix):
                 path = path[: -len(suffix)]
         parts = path.split("/")

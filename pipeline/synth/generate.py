@@ -221,7 +221,7 @@ def worker_core_sets(workers: int, threads: int) -> list[list[int]] | None:
     Why: a Cycles process rendering with ``threads`` threads keeps one more thread busy-waiting;
     unpinned, those spinners take CPU from the other workers' render threads.  Pinned, each
     worker's spinner only competes with its own threads (docs/benchmarks.md, "Data generator").
-    Returns None (no pinning) for one worker, when the cores do not divide, or off Linux.
+    Returns None (no pinning) for one worker, when the threads do not fit the cores, or off Linux.
     """
     if workers < 2 or not hasattr(os, "sched_getaffinity"):
         return None
@@ -404,7 +404,7 @@ def run_workers(function, config, chunks: list[list[int]], workers: int, out: st
                 on_progress(records[index])
 
     context = mp.get_context("spawn")
-    core_sets = worker_core_sets(workers, config.render.threads) if getattr(config, "pin_workers", True) else None
+    core_sets = worker_core_sets(workers, config.render.threads) if config.pin_workers else None
     with cf.ProcessPoolExecutor(workers, mp_context=context, initializer=_quiet_worker_init,
                                 initargs=(context.Value("i", 0), core_sets)) as pool:
         pending = {pool.submit(function, config, chunk) for chunk in chunks}

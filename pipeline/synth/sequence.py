@@ -57,6 +57,8 @@ class SequenceConfig:
     frame_format: str = "png"
     #: JPEG quality (1..100) of ``frame_format="jpg"``.
     jpeg_quality: int = 95
+    #: Pin each worker process to its own cores when workers × threads fits (``generate.worker_core_sets``).
+    pin_workers: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
