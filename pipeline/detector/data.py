@@ -1,7 +1,7 @@
 """Training samples for the detector from a NOCS-layout dataset (``lapose data generate`` output).
 
-Each image prefix gives ``<prefix>_color.png`` (RGB; or ``_color.jpg``, see ``nd.color_file``), ``<prefix>_mask.png`` (instance id per
-pixel, 255 = background) and ``<prefix>_meta.txt`` (``inst_id cls_id ...``; cls_id 0 =
+Each image prefix gives ``<prefix>_color.png`` (RGB; or ``_color.jpg``, see ``nd.color_file``),
+``<prefix>_mask.png`` (instance id per pixel, 255 = background) and ``<prefix>_meta.txt`` (``inst_id cls_id ...``; cls_id 0 =
 distractor, not a target).  Targets are in torchvision's detection format.
 """
 from __future__ import annotations

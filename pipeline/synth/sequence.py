@@ -160,22 +160,32 @@ def _worker_render(config: SequenceConfig, frames: list[int]) -> list[dict]:
             _write_jpeg_frame(color, frame_path, config.jpeg_quality)
             os.unlink(color)  # the NOCS colour becomes <prefix>_color.jpg, the same pixels as the frame
             color = prefix + "_color.jpg"
-            with open(frame_path, "rb") as src:
-                nd.atomic_write_bytes(color, src.read())
-        if config.symlink_color:
-            try:
-                tmp = color + ".lnk"
-                if os.path.lexists(tmp):
-                    os.unlink(tmp)
-                os.symlink(os.path.join("..", "frames", frame_file), tmp)
-                os.replace(tmp, color)
-            except OSError:
-                pass  # keep the copy
+        _link_colour(frame_path, color, config.symlink_color)
         record.update({"index": frame, "prefix": f"nocs/{name}", "frame": f"frames/{frame_file}",
                        "seconds": {**record["seconds"], "total": round(time.perf_counter() - start, 4)}})
         _append_record(config.out, RECORD_NAME, record)
         records.append(record)
     return records
+
+
+def _link_colour(frame_path: str, colour_path: str, symlink: bool) -> None:
+    """Make ``colour_path`` (the NOCS-layout colour image) a relative symlink to the frame file.
+
+    Falls back to a copy where symlinks fail or are not wanted; a copy already in place is kept.
+    """
+    if symlink:
+        try:
+            tmp = colour_path + ".lnk"
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
+            os.symlink(os.path.relpath(frame_path, os.path.dirname(colour_path)), tmp)
+            os.replace(tmp, colour_path)
+            return
+        except OSError:
+            pass
+    if not os.path.exists(colour_path):
+        with open(frame_path, "rb") as src:
+            nd.atomic_write_bytes(colour_path, src.read())
 
 
 def _write_jpeg_frame(png_path: str, jpeg_path: str, quality: int) -> None:
