@@ -1,12 +1,12 @@
-"""Quality and speed of a detector checkpoint: mask AP50 on held-out generated images and on the sample.
+"""Quality and speed of a detector checkpoint: COCO box/mask AP on held-out generated images and on the sample.
 
     .venv/bin/python bench/bench_detector.py --ckpt models/detector_default.pt \
         [--data DIR --val-fraction 0.15 --seed 0] [--sequence examples/sample_sequence] [--threads 1]
 
 ``--data`` re-creates the training run's held-out split (same fraction and seed as
 ``lapose train-detector``); ``--sequence`` scores the ground-truth masks of a generated
-sequence's ``nocs/`` folder.  Prints mask AP at IoU 0.5 per category, precision/recall at
-score >= 0.5 and images/s of detection.
+sequence's ``nocs/`` folder.  Prints COCO box and mask AP/AP50/AP75 (pycocotools, as
+``lapose eval-detector``), precision/recall at the pipeline's default --min-score and images/s.
 """
 from __future__ import annotations
 
@@ -34,8 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from pipeline.detector import Detector
-    from pipeline.detector.data import find_prefixes
-    from pipeline.detector.train import evaluate_detector, split_prefixes
+    from pipeline.detector.data import find_prefixes, split_prefixes
+    from pipeline.detector.evaluate import evaluate_detector, format_report
 
     torch.set_num_threads(args.threads)
     det = Detector.from_checkpoint(args.ckpt)
@@ -50,10 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         metrics = evaluate_detector(det, prefixes)
         metrics["images_per_s"] = len(prefixes) / (time.perf_counter() - t0)
         results[name] = metrics
-        per = ", ".join(f"{k} {v:.2f}" for k, v in metrics["per_category_ap50"].items())
-        print(f"{name}: {metrics['images']} images, {metrics['instances']} instances: mask AP50 "
-              f"{metrics['mask_ap50']:.3f} ({per}); precision {metrics['precision']:.3f}, recall "
-              f"{metrics['recall']:.3f} at score >= 0.5; {metrics['images_per_s']:.2f} images/s (incl. scoring)")
+        print(f"{name}: {format_report(metrics)}; {metrics['images_per_s']:.2f} images/s (incl. scoring)")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0

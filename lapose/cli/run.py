@@ -1,4 +1,4 @@
-"""``lapose run`` (image sequence → per-frame 9DoF poses) and ``lapose train-detector``."""
+"""``lapose run`` (image sequence → per-frame 9DoF poses), ``lapose train-detector`` and ``lapose eval-detector``."""
 from __future__ import annotations
 
 import argparse
@@ -83,6 +83,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--init", help="continue from this detector checkpoint")
     t.set_defaults(func=train_detector_command)
 
+    e = subparsers.add_parser(
+        "eval-detector", help="COCO box and mask AP of a detector checkpoint on NOCS-layout images",
+        description="Run a detector checkpoint on every NOCS-layout image under --data (or the held-out split of "
+                    "`lapose train-detector` with --val-fraction/--seed) and write OUT/detector_metrics.json: "
+                    "COCO box and mask AP, AP50, AP75 overall and per class (pycocotools), and precision/recall "
+                    "at --min-score (IoU 0.5).")
+    e.add_argument("--ckpt", required=True, help="detector checkpoint (e.g. models/detector_default.pt)")
+    e.add_argument("--data", required=True, help="folder of NOCS-layout images (*_color.png|jpg, *_mask.png, *_meta.txt)")
+    e.add_argument("--out", required=True, help="output folder (receives detector_metrics.json)")
+    e.add_argument("--min-score", type=float, default=None,
+                   help="score threshold of the precision/recall figures (default: lapose run's detector default)")
+    e.add_argument("--val-fraction", type=float, default=None,
+                   help="score only the held-out split train-detector made with this fraction and --seed")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--limit", type=int, default=None, help="only the first N images")
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    e.set_defaults(func=eval_detector_command)
+
 
 def _setup_logging() -> None:
     logger = logging.getLogger("lapose")
@@ -102,7 +121,10 @@ def config_from_args(args: argparse.Namespace):
         raise ValueError("give either --camera or --fov, not both")
     if args.smooth < 0:
         raise ValueError(f"--smooth must be >= 0 frames, got {args.smooth}")
-    min_score = args.min_score if args.min_score is not None else (0.0 if args.detections or args.gt_masks else 0.3)
+    from pipeline.detector.evaluate import DEFAULT_MIN_SCORE
+
+    min_score = args.min_score if args.min_score is not None else (
+        0.0 if args.detections or args.gt_masks else DEFAULT_MIN_SCORE)
     if not 0.0 <= min_score <= 1.0:
         raise ValueError(f"--min-score must be in [0, 1], got {min_score}")
     return RunConfig(
@@ -185,4 +207,17 @@ def train_detector_command(args: argparse.Namespace) -> int:
                       seed=args.seed, device=args.device, workers=args.workers, init=args.init)
     report = train_detector(cfg)
     print(report.text())
+    return 0
+
+
+def eval_detector_command(args: argparse.Namespace) -> int:
+    from pipeline.detector.evaluate import DEFAULT_MIN_SCORE, DetectorEvalConfig, format_report, run_detector_eval
+
+    _set_threads(args.threads)
+    cfg = DetectorEvalConfig(ckpt=args.ckpt, data=args.data, out=args.out,
+                             min_score=DEFAULT_MIN_SCORE if args.min_score is None else args.min_score,
+                             val_fraction=args.val_fraction, seed=args.seed, limit=args.limit, device=args.device)
+    report = run_detector_eval(cfg)
+    print(format_report(report))
+    print(f"  wrote {os.path.join(args.out, 'detector_metrics.json')}")
     return 0

@@ -31,6 +31,15 @@ def find_prefixes(root: str | os.PathLike) -> list[str]:
     return out
 
 
+def split_prefixes(prefixes: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Deterministic train/val split by seed."""
+    order = np.random.default_rng(seed).permutation(len(prefixes))
+    n_val = int(round(len(prefixes) * val_fraction)) if len(prefixes) > 1 else 0
+    val = sorted(prefixes[i] for i in order[:n_val])
+    train = sorted(prefixes[i] for i in order[n_val:])
+    return train, val
+
+
 def load_targets(prefix: str) -> tuple[np.ndarray, list[tuple[int, np.ndarray]]]:
     """(RGB uint8 image, [(NOCS class id, bool mask), ...]) of one prefix; distractors and empty masks skipped."""
     rgb = nd.read_color(nd.color_file(prefix))

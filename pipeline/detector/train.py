@@ -1,8 +1,8 @@
 """``lapose train-detector``: train the Mask R-CNN on generated data and measure it on held-out images.
 
 Training is plain SGD with momentum, linear warm-up and cosine decay.  A fixed fraction of
-the images (chosen by seed) is held out; the report gives mask AP at IoU 0.5 per category
-on them (VOC all-point interpolation), plus precision/recall at score 0.5.  The checkpoint
+the images (chosen by seed) is held out; the report gives COCO box and mask AP on them
+(:mod:`.evaluate`, pycocotools), plus precision/recall at the pipeline's default --min-score.  The checkpoint
 (``OUT/detector.pt``, float16 weights) and ``OUT/eval.json`` are written atomically;
 ``OUT/train_log.jsonl`` gets one line per logged step.
 """
@@ -15,11 +15,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-from lapose.categories import CATEGORIES
-
-from .data import DetectionDataset, collate, find_prefixes, load_targets
+from .data import DetectionDataset, collate, find_prefixes, split_prefixes
+from .evaluate import evaluate_detector, format_report
 from .inference import Detector, save_detector_checkpoint
 from .model import DetectorConfig, build_maskrcnn
 
@@ -53,88 +50,11 @@ class TrainReport:
     metrics: dict
 
     def text(self) -> str:
-        m = self.metrics
         lines = [f"detector: {self.steps} steps on {self.train_images} images in {self.seconds / 60:.1f} min -> "
-                 f"{self.checkpoint}",
-                 f"  held-out ({self.val_images} images): mask AP50 {m.get('mask_ap50', float('nan')):.3f}, "
-                 f"precision {m.get('precision', float('nan')):.3f}, recall {m.get('recall', float('nan')):.3f} "
-                 f"at score >= 0.5"]
-        per = m.get("per_category_ap50", {})
-        if per:
-            lines.append("  AP50 per category: " + ", ".join(f"{k} {v:.2f}" for k, v in per.items()))
+                 f"{self.checkpoint}"]
+        if self.metrics:
+            lines.append(f"  held-out ({self.val_images} images): " + format_report(self.metrics))
         return "\n".join(lines)
-
-
-def _mask_iou_matrix(pred: list[np.ndarray], gt: list[np.ndarray]) -> np.ndarray:
-    if not pred or not gt:
-        return np.zeros((len(pred), len(gt)))
-    P = np.array([p.reshape(-1) for p in pred], np.float32)
-    G = np.array([g.reshape(-1) for g in gt], np.float32)
-    inter = P @ G.T
-    union = P.sum(1)[:, None] + G.sum(1)[None, :] - inter
-    return inter / np.maximum(union, 1)
-
-
-def _voc_ap(recall: np.ndarray, precision: np.ndarray) -> float:
-    r = np.concatenate([[0.0], recall, [1.0]])
-    p = np.concatenate([[0.0], precision, [0.0]])
-    for i in range(len(p) - 2, -1, -1):
-        p[i] = max(p[i], p[i + 1])
-    idx = np.flatnonzero(r[1:] != r[:-1])
-    return float(np.sum((r[idx + 1] - r[idx]) * p[idx + 1]))
-
-
-def evaluate_detector(detector: Detector, prefixes: list[str], iou: float = 0.5) -> dict:
-    """Mask AP@``iou`` per category and precision/recall at score ≥ 0.5 on ``prefixes``."""
-    scored: dict[int, list[tuple[float, bool]]] = {c: [] for c in range(1, 7)}
-    n_gt = {c: 0 for c in range(1, 7)}
-    tp = fp = 0
-    for prefix in prefixes:
-        rgb, gts = load_targets(prefix)
-        dets = detector.detect([rgb])[0]
-        for c in range(1, 7):
-            g = [m for cid, m in gts if cid == c]
-            d = sorted([x for x in dets if x.class_id == c], key=lambda x: -x.score)
-            n_gt[c] += len(g)
-            ious = _mask_iou_matrix([x.mask for x in d], g)
-            used: set[int] = set()
-            # Greedy in score order (as COCO/VOC): each GT matches at most one detection.
-            for i, det in enumerate(d):
-                free = [k for k in np.argsort(-ious[i]) if k not in used and ious[i, k] >= iou] if g else []
-                hit = bool(free)
-                if hit:
-                    used.add(int(free[0]))
-                scored[c].append((det.score, hit))
-                if det.score >= 0.5:
-                    tp, fp = tp + hit, fp + (not hit)
-    per = {}
-    for c in range(1, 7):
-        if n_gt[c] == 0:
-            continue
-        items = sorted(scored[c], key=lambda x: -x[0])
-        hits = np.array([h for _, h in items], bool)
-        ctp, cfp = np.cumsum(hits), np.cumsum(~hits)
-        recall = ctp / n_gt[c] if len(hits) else np.zeros(0)
-        precision = ctp / np.maximum(ctp + cfp, 1) if len(hits) else np.zeros(0)
-        per[CATEGORIES[c - 1]] = _voc_ap(recall, precision)
-    everything = [item for c in scored for item in scored[c]]
-    total_gt = max(sum(n_gt.values()), 1)
-    at = {}
-    for thr in (0.1, 0.2, 0.3, 0.5, 0.7):
-        kept = [hit for score, hit in everything if score >= thr]
-        at[f"{thr:g}"] = {"precision": sum(kept) / max(len(kept), 1), "recall": sum(kept) / total_gt}
-    return {"mask_ap50": float(np.mean(list(per.values()))) if per else float("nan"), "at_score": at,
-            "per_category_ap50": per, "precision": tp / max(tp + fp, 1), "recall": tp / max(sum(n_gt.values()), 1),
-            "images": len(prefixes), "instances": int(sum(n_gt.values()))}
-
-
-def split_prefixes(prefixes: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
-    """Deterministic train/val split by seed."""
-    order = np.random.default_rng(seed).permutation(len(prefixes))
-    n_val = int(round(len(prefixes) * val_fraction)) if len(prefixes) > 1 else 0
-    val = sorted(prefixes[i] for i in order[:n_val])
-    train = sorted(prefixes[i] for i in order[n_val:])
-    return train, val
 
 
 def train_detector(cfg: TrainConfig) -> TrainReport:

@@ -8,7 +8,8 @@ from lapose.formats import nocs_dataset as nd
 from pipeline.detector import Detector, DetectorConfig, build_maskrcnn
 from pipeline.detector.data import DetectionDataset, find_prefixes, load_targets
 from pipeline.detector.inference import load_detector_checkpoint, save_detector_checkpoint
-from pipeline.detector.train import TrainConfig, evaluate_detector, train_detector
+from pipeline.detector.evaluate import evaluate_detector
+from pipeline.detector.train import TrainConfig, train_detector
 from pipeline.run.detections import InstanceDetection
 
 SMALL = DetectorConfig(backbone="mobilenet_v3_small", fpn_channels=16, returned_stages=2, min_size=64, max_size=128,
@@ -49,34 +50,76 @@ def test_targets_skip_distractors(tmp_path):
 
 
 class _Oracle:
-    """Returns the ground truth of the image it is given (optionally relabelled, or nothing)."""
+    """Returns the ground truth of the image it is given (optionally relabelled, shifted, or nothing)."""
 
-    def __init__(self, prefixes, relabel=None, drop=False):
+    def __init__(self, prefixes, relabel=None, drop=False, shift=0, score=0.9):
         self.truth = [load_targets(p) for p in prefixes]
-        self.relabel, self.drop = relabel, drop
+        self.relabel, self.drop, self.shift, self.score = relabel, drop, shift, score
 
     def detect(self, images):
         (rgb,) = images
         inst = next(i for image, i in self.truth if np.array_equal(image, rgb))
         if self.drop:
             return [[]]
-        return [[InstanceDetection(self.relabel or c, np.array([0, 0, 1, 1]), m, 0.9) for c, m in inst]]
+        return [[InstanceDetection(self.relabel or c, np.array([0, 0, 1, 1]), np.roll(m, self.shift, axis=1),
+                                   self.score) for c, m in inst]]
 
 
-def test_evaluation_maths(tmp_path):
+def test_coco_evaluation(tmp_path):
+    """pycocotools' figures for perfect, wrong-class, missing, shifted and low-score detections."""
     prefixes = _dataset(tmp_path, n=3)
-    for det, ap, prec, rec in [(_Oracle(prefixes), 1.0, 1.0, 1.0), (_Oracle(prefixes, relabel=3), 0.0, 0.0, 0.0),
-                               (_Oracle(prefixes, drop=True), 0.0, 0.0, 0.0)]:
-        m = evaluate_detector(det, prefixes)
-        assert m["mask_ap50"] == pytest.approx(ap) and m["precision"] == pytest.approx(prec)
-        assert m["recall"] == pytest.approx(rec) and m["instances"] == 6
+    perfect = evaluate_detector(_Oracle(prefixes), prefixes)
+    assert perfect["instances"] == 6 and perfect["detections"] == 6
+    for kind in ("box", "mask"):
+        m = perfect[kind]
+        assert (m["AP"], m["AP50"], m["AP75"]) == (pytest.approx(1.0), pytest.approx(1.0), pytest.approx(1.0))
+        assert set(m["per_class"]) == {"bottle", "mug"} and m["per_class"]["mug"]["AP50"] == pytest.approx(1.0)
+        assert m["at_min_score"]["precision"] == 1.0 and m["at_min_score"]["recall"] == 1.0
+    wrong = evaluate_detector(_Oracle(prefixes, relabel=3), prefixes)
+    assert wrong["mask"]["AP50"] == 0.0 and wrong["mask"]["at_min_score"]["precision"] == 0.0
+    assert set(wrong["mask"]["per_class"]) == {"bottle", "mug"}  # camera has no ground truth: not averaged
+    missing = evaluate_detector(_Oracle(prefixes, drop=True), prefixes)
+    assert missing["box"]["AP"] == 0.0 and missing["box"]["at_min_score"]["recall"] == 0.0
+    # 18-px-wide boxes shifted by 6 px: IoU 12/24 = 0.5, a hit at AP50 but not at AP75.
+    shifted = evaluate_detector(_Oracle(prefixes, shift=6), prefixes)
+    assert shifted["mask"]["AP50"] == pytest.approx(1.0) and shifted["mask"]["AP75"] == 0.0
+    assert 0.0 < shifted["mask"]["AP"] < 0.2
+    # Below --min-score the detections still count for AP, but not for precision/recall at the threshold.
+    faint = evaluate_detector(_Oracle(prefixes, score=0.1), prefixes, min_score=0.3)
+    assert faint["mask"]["AP50"] == pytest.approx(1.0) and faint["mask"]["at_min_score"]["recall"] == 0.0
+
+
+def test_eval_detector_command(tmp_path, capsys):
+    from lapose.cli.main import main
+
+    _dataset(tmp_path / "data", n=4)
+    save_detector_checkpoint(tmp_path / "d.pt", build_maskrcnn(SMALL).eval(), SMALL)
+    rc = main(["eval-detector", "--ckpt", str(tmp_path / "d.pt"), "--data", str(tmp_path / "data"),
+               "--out", str(tmp_path / "ev"), "--val-fraction", "0.5", "--threads", "1"])
+    assert rc == 0 and "box : AP" in capsys.readouterr().out
+    report = json.loads((tmp_path / "ev" / "detector_metrics.json").read_text())
+    assert report["images"] == 2 and report["split"] == {"val_fraction": 0.5, "seed": 0}
+    for kind in ("box", "mask"):
+        assert set(report[kind]) >= {"AP", "AP50", "AP75", "per_class", "at_min_score"}
+        assert report[kind]["at_min_score"]["min_score"] == 0.3
+        assert all(v is None or 0.0 <= v <= 1.0 for v in (report[kind]["AP"], report[kind]["AP50"]))
+    # Bad input: a clear error and nothing written.
+    for argv, message in [(["--ckpt", str(tmp_path / "nope.pt")], "does not exist"),
+                          (["--ckpt", str(tmp_path / "d.pt"), "--min-score", "2"], "--min-score must be in"),
+                          (["--ckpt", str(tmp_path / "d.pt"), "--val-fraction", "1.5"], "--val-fraction must be")]:
+        rc = main(["eval-detector", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "bad"), *argv])
+        assert rc == 2 and message in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    rc = main(["eval-detector", "--ckpt", str(tmp_path / "junk.pt"), "--data", str(tmp_path / "data"),
+               "--out", str(tmp_path / "bad")])
+    assert rc == 2 and "not a lapose detector checkpoint" in capsys.readouterr().err
 
 
 def test_short_training_checkpoint_and_inference(tmp_path):
     _dataset(tmp_path / "data", n=6)
     report = train_detector(TrainConfig(data=str(tmp_path / "data"), out=str(tmp_path / "det"), epochs=1,
                                         batch_size=2, lr=0.005, image_size=64, val_fraction=0.34, model=SMALL))
-    assert report.steps == 2 and report.val_images == 2 and "mask_ap50" in report.metrics
+    assert report.steps == 2 and report.val_images == 2 and "AP50" in report.metrics["mask"]
     ckpt = tmp_path / "det" / "detector.pt"
     evaluation = json.loads((tmp_path / "det" / "eval.json").read_text())
     assert evaluation["train_images"] == 4 and "detector:" in report.text()
