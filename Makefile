@@ -12,7 +12,7 @@ venv: $(STAMP)
 $(STAMP): constraints.txt pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade "pip>=24"
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[render,test]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[render,ray,test]"
 	@touch $(STAMP)
 
 test: venv

@@ -9,11 +9,14 @@ No torch, no network, nothing written into the add-on folder.
 """
 from __future__ import annotations
 
+import os
+
 import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
+from . import ar_export
 from . import blender_io as bio
 from . import export as exporter
 from . import preview, review
@@ -118,6 +121,40 @@ class LAPOSE_OT_export_poses(_NeedsImportedPoses, bpy.types.Operator, ExportHelp
         try:
             path = exporter.export_poses(context.scene, self.filepath, self.overwrite)
         except (ValueError, FileExistsError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"LaPose: wrote {path}")
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_export_ar(_NeedsImportedPoses, bpy.types.Operator, ExportHelper):
+    """Export the camera and proxies for AR viewers: USDZ (iOS Quick Look) or GLB (Scene Viewer, model-viewer)"""
+
+    bl_idname = "lapose.export_ar"
+    bl_label = "Export for AR viewers"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".usdz"
+    filter_glob: StringProperty(default="*.usdz;*.glb", options={"HIDDEN"})
+    format: EnumProperty(name="Format", default="usdz",
+                         items=[("usdz", "USDZ", "iOS / visionOS Quick Look"),
+                                ("glb", "GLB", "Android Scene Viewer, <model-viewer>, web")])
+    overwrite: BoolProperty(name="Overwrite", default=False, description="Replace an existing file")
+
+    def check(self, context):
+        """Keep the file extension in step with the chosen format."""
+        ext = ar_export.FORMATS[self.format]
+        root, old = os.path.splitext(self.filepath)
+        if old.lower() != ext:
+            self.filepath = (root if old.lower() in ar_export.FORMATS.values() else self.filepath) + ext
+            return True
+        return False
+
+    def execute(self, context):
+        self.check(context)
+        try:
+            path = ar_export.export_ar(context.scene, self.filepath, self.format, self.overwrite)
+        except (ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         self.report({"INFO"}, f"LaPose: wrote {path}")
@@ -401,6 +438,7 @@ class LAPOSE_PT_review(bpy.types.Panel):
         layout.operator(LAPOSE_OT_render_preview.bl_idname, icon="RENDER_ANIMATION")
         layout.operator(LAPOSE_OT_export_poses.bl_idname, icon="EXPORT")
         layout.operator(LAPOSE_OT_export_training.bl_idname, icon="OUTLINER_COLLECTION")
+        layout.operator(LAPOSE_OT_export_ar.bl_idname, icon="EXPORT")
 
 
 def menu_import(self, context):
@@ -409,11 +447,12 @@ def menu_import(self, context):
 
 def menu_export(self, context):
     self.layout.operator(LAPOSE_OT_export_poses.bl_idname, text="LaPose poses (.jsonl)")
+    self.layout.operator(LAPOSE_OT_export_ar.bl_idname, text="LaPose for AR viewers (.usdz/.glb)")
 
 
 CLASSES = (
     LAPOSE_PG_review_item, LAPOSE_PG_scene, LAPOSE_AddonPreferences,
-    IMPORT_SCENE_OT_lapose_poses, LAPOSE_OT_export_poses, LAPOSE_OT_export_training,
+    IMPORT_SCENE_OT_lapose_poses, LAPOSE_OT_export_poses, LAPOSE_OT_export_ar, LAPOSE_OT_export_training,
     LAPOSE_OT_render_preview, LAPOSE_OT_next_uncertain, LAPOSE_OT_set_flag, LAPOSE_OT_nudge,
     LAPOSE_OT_key_pose, LAPOSE_OT_set_track_size, LAPOSE_OT_copy_pose, LAPOSE_UL_review, LAPOSE_PT_review,
 )

@@ -12,6 +12,7 @@ module (``bl_pkg/cli/blender_ext.py``, a standalone script).
 from __future__ import annotations
 
 import ast
+import contextlib
 import importlib
 import importlib.util
 import os
@@ -178,24 +179,17 @@ def build_extension(out: str | os.PathLike, validate: bool = True) -> BuildResul
     return BuildResult(staging, zip_path, origin)
 
 
-def write_preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, proxy_shape: str = "BOX",
-                        preview_dir: str | os.PathLike | None = None, video: str | os.PathLike | None = None,
-                        samples: int = 16) -> dict:
-    """Build the AR-preview scene of ``poses`` headless and save it as ``blend`` (and optionally render).
+@contextlib.contextmanager
+def addon_session():
+    """The extension enabled in this process's Blender (``bpy``) on an empty scene; yields its module.
 
-    Runs Blender in this process through the ``bpy`` module: the extension is staged in a temporary
-    folder, enabled from a temporary local repository, used to import the poses, and disabled again.
-    Blender's user folders point at temporary directories unless ``BLENDER_USER_RESOURCES`` is set
-    before the first ``import bpy``, so nothing outside the given outputs is written.
-    Returns the import summary plus the written paths.
+    The extension is staged in a temporary folder, enabled from a temporary local repository,
+    and disabled again (factory settings restored) on exit.  Blender's user folders point at
+    temporary directories unless ``BLENDER_USER_RESOURCES`` is set before the first ``import bpy``,
+    so nothing outside the caller's outputs is written.
     """
     import tempfile
 
-    poses, blend = Path(poses).resolve(), Path(blend).resolve()
-    if not poses.is_file():
-        raise FileNotFoundError(f"poses file not found: {poses}")
-    if blend.suffix != ".blend":
-        raise CommandError(f"--blend must end in .blend, got {blend.name}")
     with tempfile.TemporaryDirectory(prefix="lapose-addon-") as tmp:
         if "bpy" not in sys.modules:
             os.environ.setdefault("BLENDER_USER_RESOURCES", os.path.join(tmp, "blender"))
@@ -211,23 +205,41 @@ def write_preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, prox
                                                            custom_directory=str(staging.parent), source="USER")
         try:
             addon_utils.enable(module, default_set=True, handle_error=None)
-            ext = importlib.import_module(module)
-            summary = ext.blender_io.import_poses(bpy.context.scene, str(poses), proxy_shape)
-            ext.review.rebuild_items(bpy.context.scene)
-            written = {}
-            if preview_dir is not None:
-                written["preview"] = ext.preview.render_preview(bpy.context.scene, str(preview_dir), "IMAGES",
-                                                                samples=samples)
-            if video is not None:
-                written["video"] = ext.preview.render_preview(bpy.context.scene, str(video), "VIDEO",
-                                                              samples=samples)
-            blend.parent.mkdir(parents=True, exist_ok=True)
-            bpy.ops.wm.save_as_mainfile(filepath=str(blend), relative_remap=True, compress=True)
-            written["blend"] = str(blend)
+            yield importlib.import_module(module)
         finally:
             addon_utils.disable(module, default_set=True)
             bpy.context.preferences.extensions.repos.remove(repo)
             bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def write_preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, proxy_shape: str = "BOX",
+                        preview_dir: str | os.PathLike | None = None, video: str | os.PathLike | None = None,
+                        samples: int = 16) -> dict:
+    """Build the AR-preview scene of ``poses`` headless and save it as ``blend`` (and optionally render).
+
+    Runs Blender in this process through the ``bpy`` module (:func:`addon_session`): the add-on
+    imports the poses, the scene is saved.  Returns the import summary plus the written paths.
+    """
+    poses, blend = Path(poses).resolve(), Path(blend).resolve()
+    if not poses.is_file():
+        raise FileNotFoundError(f"poses file not found: {poses}")
+    if blend.suffix != ".blend":
+        raise CommandError(f"--blend must end in .blend, got {blend.name}")
+    with addon_session() as ext:
+        import bpy  # noqa: PLC0415
+
+        summary = ext.blender_io.import_poses(bpy.context.scene, str(poses), proxy_shape)
+        ext.review.rebuild_items(bpy.context.scene)
+        written = {}
+        if preview_dir is not None:
+            written["preview"] = ext.preview.render_preview(bpy.context.scene, str(preview_dir), "IMAGES",
+                                                            samples=samples)
+        if video is not None:
+            written["video"] = ext.preview.render_preview(bpy.context.scene, str(video), "VIDEO",
+                                                          samples=samples)
+        blend.parent.mkdir(parents=True, exist_ok=True)
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend), relative_remap=True, compress=True)
+        written["blend"] = str(blend)
     return {**summary, **written}
 
 

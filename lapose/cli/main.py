@@ -13,6 +13,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lapose.cli.data",
     "lapose.cli.addon",
     "lapose.cli.run",
+    "lapose.cli.export",
     "lapose.cli.metrics",
     "lapose.cli.train",
     "lapose.cli.eval",
