@@ -46,6 +46,10 @@ def _add_render_options(parser: argparse.ArgumentParser, default_quality: str) -
     parser.add_argument("--no-denoise", action="store_true", help="turn OpenImageDenoise off")
     parser.add_argument("--denoiser-quality", choices=("HIGH", "BALANCED", "FAST"), default=None,
                         help="OpenImageDenoise quality (overrides --quality)")
+    parser.add_argument("--appearance", choices=("plain", "varied"), default="plain",
+                        help="look of the images (default plain: flat colours, procedural floors, clean image); "
+                             "varied: printed/photo labels, metal, glossy ceramics, photo tables, HDRI lighting, "
+                             "camera blur, noise, white balance and JPEG (docs/data_generator.md)")
     parser.add_argument("--png-compression", type=int, default=1, metavar="LEVEL",
                         help="PNG compression level 0-9 of the colour images (9: smallest, slowest); default 1")
     parser.add_argument("--workers", type=int, default=2, help="worker processes, each with its own Blender")
@@ -157,7 +161,8 @@ def run_generate(args) -> int:
     lo, hi = _object_range(args.objects)
     cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=lo,
-                        max_objects=hi, max_distractors=args.distractors, backgrounds=_list_images(args.backgrounds))
+                        max_objects=hi, max_distractors=args.distractors, backgrounds=_list_images(args.backgrounds),
+                        appearance=args.appearance)
     config = GenerateConfig(out=args.out, images=args.images, seed=args.seed, split=args.split, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,
                             meshes=args.meshes, limit=args.limit, progress=not args.no_progress)
@@ -180,7 +185,7 @@ def run_sequence(args) -> int:
     cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=args.objects,
                         max_objects=args.objects, max_distractors=0, elevation_deg=(28.0, 55.0),
-                        distance_factor=(1.0, 1.08))
+                        distance_factor=(1.0, 1.08), appearance=args.appearance)
     config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,
                             objects=args.objects, split=args.split, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,

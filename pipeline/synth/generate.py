@@ -33,6 +33,7 @@ from lapose import __version__
 from lapose.categories import CATEGORIES, category
 from lapose.formats import nocs_dataset as nd
 
+from .appearance import appearance_sources, check_appearance
 from .render import RenderConfig
 from .scene import SceneConfig, sample_scene
 from .shapes import (DEFAULT_POOL_SIZE, SPLIT_CODES, Shape, find_user_meshes, load_user_mesh, make_shape,
@@ -94,12 +95,22 @@ class GenerateConfig:
         """Everything that changes the images (not the count, workers, threads or limit)."""
         scene = dataclasses.asdict(self.scene)
         scene["intrinsics"] = self.scene.intrinsics.to_dict()
+        scene.pop("appearance")
+        scene.update(appearance_settings(self.scene.appearance))
         render = dataclasses.asdict(self.render)
         render.pop("threads")
         return {"generator_version": GENERATOR_VERSION, "seed": self.seed, "split": self.split,
                 "pool_size": self.effective_pool_size, "library_seed": self.library_seed,
                 "meshes": os.path.abspath(self.meshes) if self.meshes else None,
                 "scene": json.loads(json.dumps(scene)), "render": render}
+
+
+def appearance_settings(appearance: str) -> dict:
+    """The run-settings entries of an appearance preset: none for "plain" (so folders made before
+    the presets existed keep their settings and resume), else its name and photo/HDRI sources."""
+    if appearance == "plain":
+        return {}
+    return {"appearance": appearance, "appearance_sources": appearance_sources()}
 
 
 def image_prefix(split: str, index: int) -> str:
@@ -349,6 +360,7 @@ def generate(config: GenerateConfig, on_progress: Callable[[dict], None] | None 
     Bad settings and an unwritable output raise before anything is rendered.
     """
     check_blender()
+    check_appearance(config.scene.appearance)
     check_output_folder(config.out)
     if config.meshes:
         find_user_meshes(config.meshes)  # fail early on a bad mesh folder

@@ -29,6 +29,7 @@ from lapose.formats import nocs_dataset as nd
 from lapose.geometry.axes import blender_camera_matrix_world, invert_rigid
 from lapose.geometry.boxes import mask_to_bbox
 
+from .appearance import apply_camera_effects
 from .scene import HANDLE_OFFSET, ObjectSpec, SceneSpec
 
 #: Depth values beyond this (metres) are Cycles' "no hit" and become 0.
@@ -163,6 +164,15 @@ class Renderer:
         background = nt.nodes.new("ShaderNodeBackground")
         background.inputs["Color"].default_value = (*spec.world["color"], 1.0)
         background.inputs["Strength"].default_value = spec.world["strength"]
+        if spec.world.get("hdri"):  # image-based light (varied preset)
+            coords = nt.nodes.new("ShaderNodeTexCoord")
+            mapping = nt.nodes.new("ShaderNodeMapping")
+            mapping.inputs["Rotation"].default_value = (0.0, 0.0, np.radians(spec.world.get("hdri_rotation_deg", 0.0)))
+            env = nt.nodes.new("ShaderNodeTexEnvironment")
+            env.image = bpy.data.images.load(spec.world["hdri"], check_existing=True)
+            nt.links.new(coords.outputs["Generated"], mapping.inputs["Vector"])
+            nt.links.new(mapping.outputs["Vector"], env.inputs["Vector"])
+            nt.links.new(env.outputs["Color"], background.inputs["Color"])
         out = nt.nodes.new("ShaderNodeOutputWorld")
         nt.links.new(background.outputs["Background"], out.inputs["Surface"])
         self.world_background = background
@@ -179,6 +189,146 @@ class Renderer:
         out = nt.nodes.new("ShaderNodeOutputMaterial")
         nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
         return mat, nt, bsdf
+
+    # ----------------------------------------------------------------------------------
+    # Varied looks (pipeline.synth.appearance): prints, photos, coat, bump, emission
+    # ----------------------------------------------------------------------------------
+    def _look_material(self, name: str, look: dict):
+        """Principled material of a look dict; plain looks (colour, roughness, metallic) as before."""
+        mat, nt, bsdf = self._principled(name, look["color"], look["roughness"], look["metallic"])
+        if look.get("coat"):
+            bsdf.inputs["Coat Weight"].default_value = float(look["coat"])
+            bsdf.inputs["Coat Roughness"].default_value = 0.03
+        if look.get("bump"):
+            coords = nt.nodes.new("ShaderNodeTexCoord")
+            noise = nt.nodes.new("ShaderNodeTexNoise")
+            # Object coordinates are NOCS (unit diagonal): scale by the metric size for a size-true relief.
+            noise.inputs["Scale"].default_value = float(look.get("bump_scale", 300.0)) * float(look.get("size_m", 0.2))
+            noise.inputs["Detail"].default_value = 4.0
+            bump = nt.nodes.new("ShaderNodeBump")
+            bump.inputs["Strength"].default_value = float(look["bump"])
+            bump.inputs["Distance"].default_value = 0.002
+            nt.links.new(coords.outputs["Object"], noise.inputs["Vector"])
+            nt.links.new(noise.outputs["Factor"], bump.inputs["Height"])
+            nt.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
+        if look.get("print"):
+            printed = look["print"]
+            colour, mask = self._print_color(nt, printed)
+            mix = nt.nodes.new("ShaderNodeMix")
+            mix.data_type = "RGBA"
+            mix.inputs[6].default_value = (*look["color"], 1.0)
+            nt.links.new(colour, mix.inputs[7])
+            rough = nt.nodes.new("ShaderNodeMix")  # the print has its own roughness, not metallic
+            rough.data_type = "FLOAT"
+            rough.inputs[2].default_value = look["roughness"]
+            rough.inputs[3].default_value = printed.get("roughness", 0.4)
+            metal = nt.nodes.new("ShaderNodeMix")
+            metal.data_type = "FLOAT"
+            metal.inputs[2].default_value = look["metallic"]
+            metal.inputs[3].default_value = 0.0
+            for node in (mix, rough, metal):
+                if mask is None:
+                    node.inputs[0].default_value = 1.0
+                else:
+                    nt.links.new(mask, node.inputs[0])
+            nt.links.new(mix.outputs[2], bsdf.inputs["Base Color"])
+            nt.links.new(rough.outputs[0], bsdf.inputs["Roughness"])
+            nt.links.new(metal.outputs[0], bsdf.inputs["Metallic"])
+        if look.get("emission"):
+            emission = look["emission"]
+            colour, _ = self._print_color(nt, {**emission["print"], "band": None})
+            nt.links.new(colour, bsdf.inputs["Emission Color"])
+            bsdf.inputs["Emission Strength"].default_value = float(emission["strength"])
+        return mat
+
+    def _print_color(self, nt, printed: dict):
+        """(colour socket, band-mask socket or None) of a print in object (NOCS) coordinates."""
+        bpy = self.bpy
+        coords = nt.nodes.new("ShaderNodeTexCoord")
+        xyz = nt.nodes.new("ShaderNodeSeparateXYZ")
+        nt.links.new(coords.outputs["Object"], xyz.inputs["Vector"])
+        mask = None
+        band = printed.get("band")
+        if band is not None:
+            above = nt.nodes.new("ShaderNodeMath")
+            above.operation = "GREATER_THAN"
+            above.inputs[1].default_value = band[0]
+            below = nt.nodes.new("ShaderNodeMath")
+            below.operation = "LESS_THAN"
+            below.inputs[1].default_value = band[1]
+            both = nt.nodes.new("ShaderNodeMath")
+            both.operation = "MULTIPLY"
+            nt.links.new(xyz.outputs["Y"], above.inputs[0])
+            nt.links.new(xyz.outputs["Y"], below.inputs[0])
+            nt.links.new(above.outputs[0], both.inputs[0])
+            nt.links.new(below.outputs[0], both.inputs[1])
+            mask = both.outputs[0]
+        if printed["kind"] == "photo":
+            uv = nt.nodes.new("ShaderNodeCombineXYZ")
+            if printed.get("mapping") == "planar":  # the part's own box: u along x, v along y
+                generated = coords.outputs["Generated"]
+                sep = nt.nodes.new("ShaderNodeSeparateXYZ")
+                nt.links.new(generated, sep.inputs["Vector"])
+                nt.links.new(sep.outputs["X"], uv.inputs["X"])
+                nt.links.new(sep.outputs["Y"], uv.inputs["Y"])
+            else:  # wrapped around the y axis: u = angle / 2π · repeat, v over the band height
+                angle = nt.nodes.new("ShaderNodeMath")
+                angle.operation = "ARCTAN2"
+                nt.links.new(xyz.outputs["X"], angle.inputs[0])
+                nt.links.new(xyz.outputs["Z"], angle.inputs[1])
+                u = nt.nodes.new("ShaderNodeMath")
+                u.operation = "MULTIPLY_ADD"
+                u.inputs[1].default_value = float(printed.get("repeat", 1.0)) / (2 * np.pi)
+                u.inputs[2].default_value = 0.5
+                nt.links.new(angle.outputs[0], u.inputs[0])
+                y0, y1 = band if band is not None else (-0.5, 0.5)
+                v = nt.nodes.new("ShaderNodeMath")
+                v.operation = "MULTIPLY_ADD"
+                v.inputs[1].default_value = 1.0 / max(y1 - y0, 1e-6)
+                v.inputs[2].default_value = -y0 / max(y1 - y0, 1e-6)
+                nt.links.new(xyz.outputs["Y"], v.inputs[0])
+                nt.links.new(u.outputs[0], uv.inputs["X"])
+                nt.links.new(v.outputs[0], uv.inputs["Y"])
+            tex = nt.nodes.new("ShaderNodeTexImage")
+            tex.image = bpy.data.images.load(printed["image"], check_existing=True)
+            tex.extension = "REPEAT"
+            nt.links.new(uv.outputs["Vector"], tex.inputs["Vector"])
+            return tex.outputs["Color"], mask
+        mapping = nt.nodes.new("ShaderNodeMapping")
+        scale = float(printed.get("scale", 8.0))
+        mapping.inputs["Scale"].default_value = (scale, scale, scale)
+        mapping.inputs["Rotation"].default_value = (0.0, 0.0, np.radians(printed.get("rotation_deg", 0.0)))
+        nt.links.new(coords.outputs["Object"], mapping.inputs["Vector"])
+        c1, c2, c3 = (tuple(c) for c in printed["colors"])
+        kind = printed["kind"]
+        if kind in ("checker", "bricks"):
+            tex = nt.nodes.new("ShaderNodeTexChecker" if kind == "checker" else "ShaderNodeTexBrick")
+            tex.inputs["Color1"].default_value = (*c1, 1.0)
+            tex.inputs["Color2"].default_value = (*c2, 1.0)
+            if kind == "bricks":
+                tex.inputs["Mortar"].default_value = (*c3, 1.0)
+            nt.links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
+            return tex.outputs["Color"], mask
+        node = {"stripes": "ShaderNodeTexWave", "wave": "ShaderNodeTexWave", "noise": "ShaderNodeTexNoise",
+                "voronoi": "ShaderNodeTexVoronoi", "magic": "ShaderNodeTexMagic"}[kind]
+        tex = nt.nodes.new(node)
+        if kind == "stripes":  # sharp bands: the wave's factor through a constant colour ramp
+            tex.inputs["Distortion"].default_value = 0.0
+        elif kind == "wave":
+            tex.inputs["Distortion"].default_value = 4.0
+        nt.links.new(mapping.outputs["Vector"], tex.inputs["Vector"])
+        ramp = nt.nodes.new("ShaderNodeValToRGB")
+        if kind == "stripes":
+            ramp.color_ramp.interpolation = "CONSTANT"
+        elements = ramp.color_ramp.elements
+        elements[0].color = (*c1, 1.0)
+        elements[1].color = (*c2, 1.0)
+        elements[1].position = 0.66
+        third = elements.new(0.33)
+        third.color = (*c3, 1.0)
+        fac = tex.outputs["Distance"] if kind == "voronoi" else tex.outputs["Factor"]
+        nt.links.new(fac, ramp.inputs["Fac"])
+        return ramp.outputs["Color"], mask
 
     def _table(self, spec: SceneSpec) -> None:
         bpy = self.bpy
@@ -207,6 +357,14 @@ class Renderer:
                 tex = nt.nodes.new("ShaderNodeTexImage")
                 tex.image = bpy.data.images.load(t["image"], check_existing=True)
                 color_out = tex.outputs["Color"]
+                if "tint" in t:  # grey photo textures (varied preset) take a colour
+                    tint = nt.nodes.new("ShaderNodeMix")
+                    tint.data_type = "RGBA"
+                    tint.blend_type = "MULTIPLY"
+                    tint.inputs[0].default_value = 1.0
+                    tint.inputs[7].default_value = (*t["tint"], 1.0)
+                    nt.links.new(color_out, tint.inputs[6])
+                    color_out = tint.outputs[2]
             else:
                 node = {"noise": "ShaderNodeTexNoise", "voronoi": "ShaderNodeTexVoronoi",
                         "wave": "ShaderNodeTexWave"}[kind]
@@ -241,7 +399,7 @@ class Renderer:
             ob.rotation_mode = "QUATERNION"
             ob.rotation_quaternion = mathutils.Vector(light.direction.tolist()).to_track_quat("Z", "Y")
         else:
-            data.shadow_soft_size = 0.1
+            data.shadow_soft_size = light.radius_m
             ob.location = light.direction.tolist()
         ob.visible_camera = False
         self.scene.collection.objects.link(ob)
@@ -313,8 +471,7 @@ class Renderer:
             look = obj.materials.get(part.role, obj.materials["body"])
             key = part.role
             if key not in materials:
-                materials[key] = self._principled(f"{obj.model_name}_{key}", look["color"], look["roughness"],
-                                                  look["metallic"])[0]
+                materials[key] = self._look_material(f"{obj.model_name}_{key}", {**look, "size_m": obj.scale})
             ob = self._mesh_object(f"{obj.inst_id}_{part.name}", part.mesh.vertices, part.mesh.faces,
                                    materials[key], part.smooth)
             ob.matrix_world = mathutils.Matrix(matrix.tolist())
@@ -384,8 +541,12 @@ class Renderer:
         settings.color_depth = "32"
         settings.exr_codec = "NONE"
 
-    def render_rgb(self, path: str) -> float:
-        """Render the colour image and write it to ``path`` (PNG, 8 bit RGB, atomically); returns seconds."""
+    def render_rgb(self, path: str, effects_seed: int = 0) -> float:
+        """Render the colour image and write it to ``path`` (PNG, 8 bit RGB, atomically); returns seconds.
+
+        The scene's ``camera_effects`` (varied preset) are applied to this image only, with noise
+        drawn from ``effects_seed`` (the image or frame index).
+        """
         import cv2  # noqa: PLC0415
 
         start = time.perf_counter()
@@ -400,6 +561,8 @@ class Renderer:
         finally:
             if os.path.exists(bmp):
                 os.unlink(bmp)
+        if self.scene_spec.camera_effects:
+            bgr = apply_camera_effects(bgr, self.scene_spec.camera_effects, effects_seed)
         nd.atomic_write_bytes(path, nd.encode_png(bgr, self.config.color_png_level))
         return time.perf_counter() - start
 
@@ -492,7 +655,7 @@ class Renderer:
         os.makedirs(os.path.dirname(prefix) or ".", exist_ok=True)
         color_tmp = os.path.join(self.staging_dir, f"color_{os.getpid()}.png")
         self.scene.cycles.seed = int(self.config.seed) + int(cycles_seed)
-        t_rgb = self.render_rgb(color_tmp)
+        t_rgb = self.render_rgb(color_tmp, effects_seed=cycles_seed)
         data = self.render_data()
         start = time.perf_counter()
         label, meta_rows, coord_mask, mask = labels_from_render(spec, self.T_world_cam, data, self.config)

@@ -8,7 +8,6 @@ Cameras are OpenCV camera-to-world transforms (:func:`lapose.geometry.look_at_cv
 """
 from __future__ import annotations
 
-import colorsys
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -20,6 +19,8 @@ from lapose.geometry.boxes import posed_box_corners
 from lapose.geometry.camera import REAL275, Intrinsics, project
 from lapose.geometry.rotation import rot_x, rot_z
 
+from . import appearance as looks
+from .appearance import hsv as _hsv
 from .shapes import Shape, make_distractor
 
 #: Added to an instance id for the mug-handle parts in the object-index pass.
@@ -46,8 +47,12 @@ class SceneConfig:
     border_px: float = 4.0
     #: User images for the table texture (paths); empty = procedural textures only.
     backgrounds: tuple[str, ...] = ()
+    #: Appearance preset (``pipeline.synth.appearance``): "plain" (the original look) or "varied".
+    appearance: str = "plain"
 
     def __post_init__(self) -> None:
+        if self.appearance not in looks.APPEARANCES:
+            raise ValueError(f"appearance must be one of {', '.join(looks.APPEARANCES)}, got {self.appearance!r}")
         if not 1 <= self.min_objects <= self.max_objects <= MAX_INSTANCES:
             raise ValueError(f"need 1 <= min_objects <= max_objects <= {MAX_INSTANCES}, "
                              f"got {self.min_objects}, {self.max_objects}")
@@ -85,6 +90,7 @@ class LightSpec:
     strength: float
     color: tuple[float, float, float]
     angle_deg: float = 2.0    # SUN softness
+    radius_m: float = 0.1     # POINT: radius of the emitting sphere (soft shadows)
 
 
 @dataclass
@@ -98,6 +104,8 @@ class SceneSpec:
     table: dict
     world: dict
     extra: dict = field(default_factory=dict)
+    #: Post-render camera effects of the colour image (``appearance.apply_camera_effects``); None = clean.
+    camera_effects: dict | None = None
 
     def object_pose_in_camera(self, obj: ObjectSpec, T_world_cam: np.ndarray | None = None
                               ) -> tuple[np.ndarray, np.ndarray]:
@@ -109,10 +117,6 @@ class SceneSpec:
 # --------------------------------------------------------------------------------------
 # Materials
 # --------------------------------------------------------------------------------------
-def _hsv(h, s, v) -> tuple[float, float, float]:
-    return tuple(float(c) for c in colorsys.hsv_to_rgb(h % 1.0, s, v))
-
-
 def _material(rng, color=None, roughness=None, metallic=0.0) -> dict:
     if color is None:
         color = _hsv(rng.uniform(), rng.uniform(0.2, 0.9), rng.uniform(0.25, 0.95))
@@ -301,6 +305,9 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig, shape_provider: 
                  n_objects: int | None = None, categories: Sequence[str] | None = None,
                  max_tries: int = 20) -> SceneSpec:
     """Draw a whole scene whose camera frames every object (raises ``RuntimeError`` if it cannot)."""
+    # The varied looks come from a stream of their own: the same seed gives the same objects,
+    # poses and camera in every appearance preset (and "plain" draws exactly what it always did).
+    look_rng = rng.spawn(1)[0] if config.appearance != "plain" else None
     objects = sample_objects(rng, config, shape_provider, n_objects, categories)
     target = look_target(objects, rng)
     for _ in range(max_tries):
@@ -317,8 +324,23 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig, shape_provider: 
         else:  # moving back can push a near object out at the bottom edge: keep the framing distance
             T_world_cam = camera_pose(target, distance, elevation, azimuth, roll)
         lights, world = _lights(rng)
-        return SceneSpec(config.intrinsics, objects, T_world_cam, lights, _table(rng, config.backgrounds), world,
+        spec = SceneSpec(config.intrinsics, objects, T_world_cam, lights, _table(rng, config.backgrounds), world,
                          extra={"camera": {"target": target.tolist(), "distance": float(distance),
                                            "elevation_deg": float(elevation), "azimuth_deg": float(azimuth),
                                            "roll_deg": float(roll)}})
+        if config.appearance == "varied":
+            vary_appearance(spec, look_rng, config.backgrounds)
+        return spec
     raise RuntimeError("could not find a camera that frames every object")
+
+
+def vary_appearance(spec: SceneSpec, rng: np.random.Generator, backgrounds: Sequence[str] = ()) -> None:
+    """Replace the plain looks of ``spec`` (materials, table, lights, world) by varied ones, in place,
+    and add post-render camera effects (``pipeline.synth.appearance``)."""
+    photos, hdris = looks.photo_library(), looks.hdri_library()
+    for obj in spec.objects:
+        obj.materials = looks.varied_object_materials(rng, obj.shape, photos)
+    spec.table = looks.varied_table(rng, photos, backgrounds, spec.table)
+    lights, spec.world = looks.varied_lights(rng, hdris)
+    spec.lights = [LightSpec(**light) for light in lights]
+    spec.camera_effects = looks.sample_camera_effects(rng)

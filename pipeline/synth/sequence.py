@@ -24,8 +24,9 @@ import numpy as np
 from lapose.categories import category
 from lapose.formats import nocs_dataset as nd
 
+from .appearance import check_appearance
 from .generate import (PROGRESS_DIR, STAGING_DIR, GeneratorError, RunLock, ShapeLibrary, _append_record, _progress,
-                       _remove_empty, check_blender, check_output_folder, read_records, remove_stale_temporaries,
+                       _remove_empty, appearance_settings, check_blender, check_output_folder, read_records, remove_stale_temporaries,
                        run_workers)
 from .render import RenderConfig
 from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, sample_scene
@@ -205,6 +206,7 @@ def _write_jpeg_frame(png_path: str, jpeg_path: str, quality: int) -> None:
 def render_sequence(config: SequenceConfig) -> dict:
     """Render the missing frames of the sequence, then write camera.json, poses, list and scene files."""
     check_blender()
+    check_appearance(config.scene.appearance)
     check_output_folder(config.out)
     os.makedirs(os.path.join(config.out, PROGRESS_DIR), exist_ok=True)
     try:  # fails early, before any worker starts, if no scene or path can be framed
@@ -215,6 +217,7 @@ def render_sequence(config: SequenceConfig) -> dict:
                 "objects": config.objects, "split": config.split, "intrinsics": config.scene.intrinsics.to_dict(),
                 "categories": list(config.scene.categories),
                 "render": {k: v for k, v in dataclasses.asdict(config.render).items() if k != "threads"}}
+    settings.update(appearance_settings(config.scene.appearance))  # none for "plain" (earlier records)
     if config.frame_format != "png":  # PNG sequences keep the settings record of earlier versions
         settings.update(frame_format=config.frame_format, jpeg_quality=config.jpeg_quality)
     settings_path = os.path.join(config.out, PROGRESS_DIR, f"{RECORD_NAME}.config.json")

@@ -1,0 +1,162 @@
+"""Appearance presets: the plain look is unchanged, the varied look keeps geometry and labels, camera effects."""
+import dataclasses
+import hashlib
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+from synth_testkit import HAS_BPY, SMALL_CAMERA, small_config
+
+from lapose.cli.main import main
+from lapose.formats import nocs_dataset as nd
+from pipeline.synth import appearance as looks
+from pipeline.synth.generate import GenerateConfig, ShapeLibrary, draw_scene, image_prefix
+from pipeline.synth.scene import SceneConfig
+
+#: SHA-1 of the scene descriptions of images 0-7 (seed 5) drawn by the generator *before* the
+#: appearance presets existed (commit a34762a): "plain" must keep drawing exactly these scenes.
+PLAIN_SCENES_SHA1 = "9f1b7a44ed2548d25276782289f5ba811a27d6ec"
+
+
+def _spec_json(spec) -> str:
+    def plain(o):
+        if isinstance(o, np.ndarray):
+            return np.round(o, 9).tolist()
+        if isinstance(o, float):
+            return round(o, 9)
+        if isinstance(o, dict):
+            return {k: plain(v) for k, v in sorted(o.items())}
+        if isinstance(o, (list, tuple)):
+            return [plain(v) for v in o]
+        return o
+    return json.dumps(plain({
+        "objects": [[o.inst_id, o.cls_id, o.model_name, o.T_world_obj, o.scale, o.materials] for o in spec.objects],
+        "cam": spec.T_world_cam,
+        "lights": [[li.kind, li.direction, li.strength, li.color, li.angle_deg] for li in spec.lights],
+        "table": spec.table, "world": spec.world, "K": spec.intrinsics.K}), sort_keys=True)
+
+
+def _config(appearance="plain"):
+    scene = SceneConfig(intrinsics=SMALL_CAMERA, backgrounds=("a.png", "b.png"), appearance=appearance)
+    return GenerateConfig(out="unused", images=8, seed=5, scene=scene)
+
+
+def test_plain_scenes_are_the_ones_drawn_before_the_presets():
+    library = ShapeLibrary("train", 200)
+    digest = hashlib.sha1()
+    for index in range(8):
+        spec = draw_scene(_config(), library, index)
+        assert spec.camera_effects is None
+        digest.update(_spec_json(spec).encode())
+    assert digest.hexdigest() == PLAIN_SCENES_SHA1
+
+
+def test_plain_settings_record_is_unchanged_and_varied_is_recorded():
+    plain, varied = _config().fingerprint(), _config("varied").fingerprint()
+    assert "appearance" not in plain["scene"], "folders made before the presets must still resume"
+    assert varied["scene"]["appearance"] == "varied"
+    sources = varied["scene"]["appearance_sources"]
+    assert "brick.png" in sources["photos"] and "coffee.png" not in sources["photos"]
+    assert "forest.exr" in sources["hdris"]
+
+
+def test_varied_keeps_objects_poses_and_camera_but_changes_every_look():
+    library = ShapeLibrary("train", 200)
+    kinds, prints, hdris, metals = set(), 0, 0, 0
+    for index in range(24):
+        a, b = draw_scene(_config(), library, index), draw_scene(_config("varied"), library, index)
+        np.testing.assert_array_equal(a.T_world_cam, b.T_world_cam)
+        assert [(o.model_name, o.scale) for o in a.objects] == [(o.model_name, o.scale) for o in b.objects]
+        for oa, ob in zip(a.objects, b.objects):
+            np.testing.assert_array_equal(oa.T_world_obj, ob.T_world_obj)
+            assert oa.materials != ob.materials
+            for look in ob.materials.values():
+                prints += "print" in look
+                metals += look["metallic"] == 1.0
+                if look.get("print", {}).get("kind") == "photo":
+                    assert os.path.isfile(look["print"]["image"])
+        kinds.add(b.table["kind"])
+        if b.table["kind"] == "image":
+            assert os.path.isfile(b.table["image"]) or b.table["image"] in ("a.png", "b.png")
+        if "hdri" in b.world:
+            assert os.path.isfile(b.world["hdri"])
+            hdris += 1
+        assert set(b.camera_effects) >= {"blur", "wb_gains", "jpeg_quality", "shot_noise", "seed"}
+    assert "image" in kinds and len(kinds) >= 3
+    assert prints >= 10 and metals >= 3 and hdris >= 12
+
+
+def test_camera_effects_blur_noise_white_balance_and_jpeg():
+    rng = np.random.default_rng(0)
+    image = np.zeros((96, 640, 3), np.uint8)  # 640 wide: blur sizes are used as given
+    image[:, ::8] = 255  # sharp vertical lines
+    image[48:, :, 1] = 120
+    identity = {"seed": 1, "blur": {"kind": "none"}, "exposure": 1.0, "vignette": 0.0, "wb_gains": [1.0, 1.0, 1.0],
+                "shot_noise": 0.0, "read_noise": 0.0, "jpeg_quality": 0}
+    assert np.abs(looks.apply_camera_effects(image, identity).astype(int) - image).max() <= 1
+    blurred = looks.apply_camera_effects(image, {**identity, "blur": {"kind": "defocus", "sigma_px": 4.0}})
+    assert np.abs(np.diff(blurred.astype(float), axis=1)).mean() < 0.5 * np.abs(np.diff(image.astype(float), axis=1)).mean()
+    moved = looks.apply_camera_effects(image, {**identity, "blur": {"kind": "motion", "length_px": 12.0,
+                                                                    "angle_deg": 0.0}})
+    assert moved[:, 3].mean() > 10 and moved[:, 3].max() < 255  # lines smeared sideways
+    noisy = {**identity, "shot_noise": 1e-2, "read_noise": 1e-4}
+    a, b = looks.apply_camera_effects(image, noisy), looks.apply_camera_effects(image, noisy)
+    np.testing.assert_array_equal(a, b)  # deterministic in the seed
+    assert not np.array_equal(a, looks.apply_camera_effects(image, noisy, seed_offset=1))  # another frame
+    assert 2 < np.abs(a.astype(float) - image).mean() < 40
+    warm = looks.apply_camera_effects(np.full((8, 8, 3), 128, np.uint8), {**identity, "wb_gains": [1.2, 1.0, 0.8]})
+    assert warm[..., 2].mean() > 140 and warm[..., 0].mean() < 115  # BGR: more red, less blue
+    jpeg = looks.apply_camera_effects(image, {**identity, "jpeg_quality": 30})
+    assert 0 < np.abs(jpeg.astype(int) - image).mean() < 30
+    with pytest.raises(ValueError, match="uint8"):
+        looks.apply_camera_effects(image.astype(np.float32), identity)
+    effects = looks.sample_camera_effects(rng)
+    assert looks.apply_camera_effects(image, effects).shape == image.shape
+
+
+def test_kelvin_colours_run_from_warm_to_cool():
+    warm, white, cool = looks.kelvin_rgb(2700), looks.kelvin_rgb(6600), looks.kelvin_rgb(10000)
+    assert warm[0] == 1.0 and warm[2] < 0.35
+    assert min(white) > 0.9
+    assert cool[2] == 1.0 and cool[0] < 0.8
+
+
+def test_appearance_is_checked():
+    with pytest.raises(ValueError, match="appearance"):
+        SceneConfig(appearance="fancy")
+    looks.check_appearance("varied")  # the photos ship with scikit-image and bpy here
+
+
+def test_cli_rejects_an_unknown_appearance(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--appearance", "fancy"])
+    assert exc.value.code == 2 and "--appearance" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.blender
+@pytest.mark.skipif(not HAS_BPY, reason="bpy is not installed")
+def test_varied_images_have_the_labels_of_the_plain_ones(small_dataset, tmp_path):
+    """Same seed: coord, mask, depth, meta and label files are byte-identical; only the colour differs."""
+    from pipeline.synth.generate import generate
+
+    root, config = small_dataset
+    out = tmp_path / "varied"
+    varied = dataclasses.replace(small_config(out, images=2), scene=dataclasses.replace(config.scene,
+                                                                                         appearance="varied"))
+    generate(varied)
+    for index in range(2):
+        plain_files = nd.image_files(root / image_prefix("train", index))
+        varied_files = nd.image_files(out / image_prefix("train", index))
+        for kind in ("coord", "mask", "depth", "meta", "label"):
+            assert open(plain_files[kind], "rb").read() == open(varied_files[kind], "rb").read(), kind
+        a, b = cv2.imread(plain_files["color"]), cv2.imread(varied_files["color"])
+        assert a.shape == b.shape and np.abs(a.astype(int) - b).mean() > 5
+    with pytest.raises(ValueError, match="scene"):  # a plain folder is not resumed with the varied look
+        import shutil
+
+        copy = tmp_path / "copy"
+        shutil.copytree(root, copy)
+        generate(dataclasses.replace(varied, out=str(copy)))
