@@ -20,6 +20,13 @@ PSNR against a high-sample reference (``--reference-samples``, denoised).
     .venv/bin/python bench/bench_render.py --images 16 --quality-preset fast --quality
     .venv/bin/python bench/bench_render.py --images 48 --workers 2 --quality-preset fast --pin both
 
+``--appearance both`` compares the ``plain`` and ``varied`` looks (same seeds, so the same scenes)
+side by side, interleaved in ``--rounds`` rounds (plain, varied, plain, varied, ...: each round
+extends both datasets by ``--images / --rounds`` images), and writes a plain-vs-varied contact
+sheet (rows alternate: plain, varied, of the same images):
+
+    .venv/bin/python bench/bench_render.py --images 16 --workers 2 --quality-preset fast --appearance both
+
 The machine load (1-minute load average) before and after is printed: on a shared machine
 the figures are lower bounds.
 """
@@ -45,11 +52,11 @@ from pipeline.synth.render import render_preset  # noqa: E402
 from pipeline.synth.scene import SceneConfig  # noqa: E402
 
 
-def contact_sheet(paths: list[str], out_path: str, columns: int = 4, tile=(320, 240)) -> None:
+def contact_sheet(paths: list[str], out_path: str, columns: int = 4, tile=(320, 240), rows: int = 4) -> None:
     import cv2
 
     tiles = []
-    for path in paths[: columns * columns]:
+    for path in paths[: columns * rows]:
         image = cv2.imread(path)
         tiles.append(cv2.resize(image, tile, interpolation=cv2.INTER_AREA))
     while len(tiles) % columns:
@@ -65,8 +72,8 @@ def throughput(args, pin: bool = True) -> dict:
     render = render_preset(args.quality_preset, samples=args.samples, denoise=not args.no_denoise,
                            denoiser_quality=args.denoiser_quality)
     config = GenerateConfig(out=out, images=args.images, seed=args.seed, workers=args.workers,
-                            threads_per_worker=args.threads, render=render, scene=SceneConfig(), progress=True,
-                            pin_workers=pin)
+                            threads_per_worker=args.threads, render=render,
+                            scene=SceneConfig(appearance=args.appearance), progress=True, pin_workers=pin)
     load_before = os.getloadavg()[0]
     usage_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
@@ -92,6 +99,56 @@ def throughput(args, pin: bool = True) -> dict:
             "worker_cpu_s_per_image": round(cpu_seconds / args.images, 3),
             "img_per_s_if_2_free_cores": round(2.0 * args.images / cpu_seconds, 3),
             "loadavg_1min_before": load_before, "loadavg_1min_after": load_after, "contact_sheet": sheet}
+
+
+def appearance_comparison(args) -> dict:
+    """Interleaved plain/varied runs on the same seeds; per-look rates, stage medians and CPU per image."""
+    render = render_preset(args.quality_preset, samples=args.samples, denoise=not args.no_denoise,
+                           denoiser_quality=args.denoiser_quality)
+    looks = ("plain", "varied")
+    outs = {look: os.path.join(args.out, f"dataset_{look}") for look in looks}
+    totals = {look: {"wall": 0.0, "cpu": 0.0} for look in looks}
+    for out in outs.values():
+        if os.path.exists(out):
+            shutil.rmtree(out)
+    load_before = os.getloadavg()[0]
+    per_round = max(1, args.images // args.rounds)
+    for round_index in range(args.rounds):
+        images = args.images if round_index == args.rounds - 1 else per_round * (round_index + 1)
+        for look in looks:
+            config = GenerateConfig(out=outs[look], images=images, seed=args.seed, workers=args.workers,
+                                    threads_per_worker=args.threads, render=render,
+                                    scene=SceneConfig(appearance=look), progress=False)
+            usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+            start = time.perf_counter()
+            generate(config)
+            totals[look]["wall"] += time.perf_counter() - start
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            totals[look]["cpu"] += (after.ru_utime + after.ru_stime) - (usage.ru_utime + usage.ru_stime)
+    result = {"images_per_look": args.images, "rounds": args.rounds, "workers": args.workers,
+              "preset": args.quality_preset, "loadavg_1min_before": load_before}
+    for look in looks:
+        records = read_records(outs[look], "train")
+        stages = {key: statistics.median(r["seconds"][key] for r in records.values())
+                  for key in next(iter(records.values()))["seconds"]}
+        result[look] = {"wall_s": round(totals[look]["wall"], 2),
+                        "wall_img_per_s": round(args.images / totals[look]["wall"], 3),
+                        "worker_cpu_s_per_image": round(totals[look]["cpu"] / args.images, 3),
+                        "median_stage_s": {k: round(v, 3) for k, v in stages.items()}}
+    result["varied_over_plain"] = {
+        "wall_img_per_s": round(result["varied"]["wall_img_per_s"] / result["plain"]["wall_img_per_s"], 3),
+        "worker_cpu_s_per_image": round(result["varied"]["worker_cpu_s_per_image"]
+                                        / result["plain"]["worker_cpu_s_per_image"], 3)}
+    result["loadavg_1min_after"] = os.getloadavg()[0]
+    paths = []
+    for start in range(0, min(args.images, 8), 4):
+        for look in looks:
+            paths += [nd.image_files(os.path.join(outs[look], image_prefix("train", i)))["color"]
+                      for i in range(start, min(start + 4, args.images))]
+    sheet = os.path.join(args.out, "contact_sheet_plain_vs_varied.png")
+    contact_sheet(paths, sheet, rows=len(paths) // 4)
+    result["contact_sheet"] = sheet
+    return result
 
 
 def quality(args) -> list[dict]:
@@ -148,12 +205,17 @@ def main() -> int:
     parser.add_argument("--denoiser-quality", default=None, choices=("HIGH", "BALANCED", "FAST"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="out/bench_render")
+    parser.add_argument("--appearance", default="plain", choices=("plain", "varied", "both"),
+                        help="look of the images; both = plain vs varied side by side, interleaved")
+    parser.add_argument("--rounds", type=int, default=2, help="interleaving rounds of --appearance both")
     parser.add_argument("--quality", action="store_true", help="also measure PSNR against a reference render")
     parser.add_argument("--quality-scenes", type=int, default=3)
     parser.add_argument("--reference-samples", type=int, default=64)
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
-    if args.pin == "both":  # side by side in one run: unpinned first, then pinned
+    if args.appearance == "both":
+        result = {"appearance": appearance_comparison(args)}
+    elif args.pin == "both":  # side by side in one run: unpinned first, then pinned
         unpinned, pinned = throughput(args, pin=False), throughput(args, pin=True)
         result = {"throughput": pinned, "throughput_unpinned": unpinned,
                   "pinned_over_unpinned": {k: round(pinned[k] / unpinned[k], 3)

@@ -71,6 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     gen.add_argument("--distractors", type=int, default=2, help="at most this many distractor objects")
     gen.add_argument("--categories", default=None, help="comma-separated subset of the six categories")
     gen.add_argument("--meshes", default=None, help="folder of user meshes: <folder>/<category>/*.obj|glb|ply")
+    gen.add_argument("--mesh-materials", choices=("own", "random"), default="own",
+                     help="user meshes: render their own materials/textures/colours where the file has them "
+                          "(own, default) or drawn looks like the procedural shapes (random)")
     gen.add_argument("--backgrounds", default=None, help="folder of images used as table textures")
     gen.add_argument("--limit", type=int, default=None, help="render at most this many new images, then stop")
     _add_render_options(gen, "fast")
@@ -165,7 +168,8 @@ def run_generate(args) -> int:
                         appearance=args.appearance)
     config = GenerateConfig(out=args.out, images=args.images, seed=args.seed, split=args.split, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,
-                            meshes=args.meshes, limit=args.limit, progress=not args.no_progress)
+                            meshes=args.meshes, mesh_materials=args.mesh_materials == "own", limit=args.limit,
+                            progress=not args.no_progress)
     manifest = generate(config)
     split = manifest["splits"][args.split]
     print(json.dumps({"out": args.out, "split": args.split, "images_completed": split["images_completed"],

@@ -128,8 +128,7 @@ def kelvin_rgb(kelvin: float) -> tuple[float, float, float]:
     r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
     g = 99.4708025861 * np.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
     b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * np.log(t - 10) - 305.0447927307)
-    srgb = np.clip(np.array([r, g, b]) / 255.0, 0.0, 1.0)
-    linear = np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
+    linear = srgb_to_linear(np.clip(np.array([r, g, b]) / 255.0, 0.0, 1.0))
     return tuple(float(c) for c in linear / linear.max())
 
 
@@ -327,7 +326,8 @@ def sample_camera_effects(rng: np.random.Generator) -> dict:
     return effects
 
 
-def _srgb_to_linear(x: np.ndarray) -> np.ndarray:
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] → linear intensities."""
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
 
 
@@ -362,7 +362,7 @@ def apply_camera_effects(bgr: np.ndarray, effects: dict, seed_offset: int = 0) -
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise ValueError(f"expected an (H, W, 3) uint8 image, got {bgr.dtype} {bgr.shape}")
     rng = np.random.default_rng([int(effects.get("seed", 0)), int(seed_offset)])
-    linear = _srgb_to_linear(bgr.astype(np.float32) / 255.0).astype(np.float32)
+    linear = srgb_to_linear(bgr.astype(np.float32) / 255.0).astype(np.float32)
     blur = effects.get("blur", {"kind": "none"})
     px = bgr.shape[1] / REFERENCE_WIDTH_PX  # blur sizes are given for a 640-pixel-wide image
     if blur["kind"] == "defocus" and blur["sigma_px"] * px >= 0.2:

@@ -40,6 +40,9 @@ from .shapes import (DEFAULT_POOL_SIZE, SPLIT_CODES, Shape, find_user_meshes, lo
                      parse_shape_id)
 
 GENERATOR_VERSION = "1.0.0"
+#: Version of the user-mesh handling (2: mugs split into body + handle, ±20 % size, own materials);
+#: in the run settings of runs with ``--meshes`` only, so other folders resume as before.
+USER_MESH_VERSION = 2
 PROGRESS_DIR = ".progress"
 STAGING_DIR = ".staging"
 log = logging.getLogger("lapose.synth")
@@ -67,6 +70,8 @@ class GenerateConfig:
     library_seed: int = 0
     #: Optional folder of user meshes ``<folder>/<category>/*.obj|glb|ply``.
     meshes: str | None = None
+    #: Render user meshes with their own materials/textures/colours where the file has them.
+    mesh_materials: bool = True
     #: Stop after rendering this many new images (None = all); the run can be resumed.
     limit: int | None = None
     #: Pin each worker process to its own cores when workers × threads fits (see ``worker_core_sets``).
@@ -102,6 +107,8 @@ class GenerateConfig:
         return {"generator_version": GENERATOR_VERSION, "seed": self.seed, "split": self.split,
                 "pool_size": self.effective_pool_size, "library_seed": self.library_seed,
                 "meshes": os.path.abspath(self.meshes) if self.meshes else None,
+                **({"user_meshes": {"version": USER_MESH_VERSION, "materials": self.mesh_materials}}
+                   if self.meshes else {}),
                 "scene": json.loads(json.dumps(scene)), "render": render}
 
 
@@ -123,17 +130,37 @@ def image_rng(seed: int, split: str, index: int) -> np.random.Generator:
 
 
 class ShapeLibrary:
-    """Picks shapes for a split: procedural pool members, or user meshes where given."""
+    """Picks shapes for a split: procedural pool members, or user meshes where given.
 
-    def __init__(self, split: str, pool_size: int, library_seed: int = 0, meshes: str | None = None):
+    A user mesh is loaded once per process and drawn at the category mean size × U(0.8, 1.2),
+    like the procedural shapes.
+    """
+
+    def __init__(self, split: str, pool_size: int, library_seed: int = 0, meshes: str | None = None,
+                 mesh_materials: bool = True):
         self.split, self.pool_size, self.library_seed = split, pool_size, library_seed
         self.user = find_user_meshes(meshes) if meshes else {}
+        self.mesh_materials = mesh_materials
+        self._loaded: dict[str, Shape] = {}
+
+    def user_shape(self, path: str, category_name: str) -> Shape:
+        """The normalised user mesh at ``path`` (cached), at the category mean size."""
+        if path not in self._loaded:
+            self._loaded[path] = load_user_mesh(path, category_name, keep_materials=self.mesh_materials)
+        return self._loaded[path]
 
     def __call__(self, category_name: str, rng: np.random.Generator) -> Shape:
         paths = self.user.get(category_name)
         if paths:
-            return load_user_mesh(paths[int(rng.integers(len(paths)))], category_name)
+            shape = self.user_shape(paths[int(rng.integers(len(paths)))], category_name)
+            return dataclasses.replace(shape, diagonal=shape.diagonal * float(rng.uniform(0.8, 1.2)))
         return make_shape(category_name, self.split, int(rng.integers(self.pool_size)), self.library_seed)
+
+    def check_user_meshes(self) -> None:
+        """Load every user mesh once; raises ``ValueError`` naming the first file that cannot be used."""
+        for name, paths in self.user.items():
+            for path in paths:
+                self.user_shape(path, name)
 
 
 # --------------------------------------------------------------------------------------
@@ -172,7 +199,8 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
     """Render ``indices`` in this process; returns their records (also appended to the record file)."""
     from .render import Renderer  # noqa: PLC0415 - imports bpy
 
-    library = ShapeLibrary(config.split, config.effective_pool_size, config.library_seed, config.meshes)
+    library = ShapeLibrary(config.split, config.effective_pool_size, config.library_seed, config.meshes,
+                           config.mesh_materials)
     renderer = Renderer(config.render, os.path.join(config.out, STAGING_DIR))
     records = []
     for index in indices:
@@ -362,8 +390,8 @@ def generate(config: GenerateConfig, on_progress: Callable[[dict], None] | None 
     check_blender()
     check_appearance(config.scene.appearance)
     check_output_folder(config.out)
-    if config.meshes:
-        find_user_meshes(config.meshes)  # fail early on a bad mesh folder
+    if config.meshes:  # fail early on a bad mesh folder or an unusable mesh
+        ShapeLibrary(config.split, 1, meshes=config.meshes, mesh_materials=config.mesh_materials).check_user_meshes()
     os.makedirs(os.path.join(config.out, PROGRESS_DIR), exist_ok=True)
     _check_fingerprint(config)
     with RunLock(config.out, config.split):

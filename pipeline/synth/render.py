@@ -29,7 +29,7 @@ from lapose.formats import nocs_dataset as nd
 from lapose.geometry.axes import blender_camera_matrix_world, invert_rigid
 from lapose.geometry.boxes import mask_to_bbox
 
-from .appearance import apply_camera_effects
+from .appearance import apply_camera_effects, srgb_to_linear as _srgb_to_linear
 from .scene import HANDLE_OFFSET, ObjectSpec, SceneSpec
 
 #: Depth values beyond this (metres) are Cycles' "no hit" and become 0.
@@ -240,6 +240,72 @@ class Renderer:
             nt.links.new(colour, bsdf.inputs["Emission Color"])
             bsdf.inputs["Emission Strength"].default_value = float(emission["strength"])
         return mat
+
+    def _mesh_look_material(self, name: str, mesh):
+        """Principled material from a trimesh visual: PBR/OBJ material colour and factors, base-colour
+        texture on the file's UVs, or per-vertex/per-face colours (attribute ``mesh_color``).
+
+        Factors missing from the file: roughness 0.5, metallic 0 (not glTF's metallic default of
+        1, which would turn every untagged OBJ/PLY into metal).
+        """
+        import trimesh  # noqa: PLC0415
+
+        visual = mesh.visual
+        if isinstance(visual, trimesh.visual.TextureVisuals):
+            material = visual.material
+            pbr = material.to_pbr() if hasattr(material, "to_pbr") else material
+            factor = np.asarray(pbr.baseColorFactor if pbr.baseColorFactor is not None else [255] * 4, np.float64)
+            factor = factor / 255.0 if factor.max() > 1.0 else factor
+            roughness = 0.5 if pbr.roughnessFactor is None else float(pbr.roughnessFactor)
+            metallic = 0.0 if pbr.metallicFactor is None else float(pbr.metallicFactor)
+            mat, nt, bsdf = self._principled(name, tuple(_srgb_to_linear(factor[:3])), roughness, metallic)
+            image = pbr.baseColorTexture
+            if image is not None and visual.uv is not None and len(visual.uv) == len(mesh.vertices):
+                tex = nt.nodes.new("ShaderNodeTexImage")
+                tex.image = self._image_from_array(f"{name}_texture", np.asarray(image.convert("RGBA")))
+                uv = nt.nodes.new("ShaderNodeUVMap")
+                uv.uv_map = "UVMap"
+                tint = nt.nodes.new("ShaderNodeMix")
+                tint.data_type = "RGBA"
+                tint.blend_type = "MULTIPLY"
+                tint.inputs[0].default_value = 1.0
+                tint.inputs[7].default_value = (*_srgb_to_linear(factor[:3]), 1.0)
+                nt.links.new(uv.outputs["UV"], tex.inputs["Vector"])
+                nt.links.new(tex.outputs["Color"], tint.inputs[6])
+                nt.links.new(tint.outputs[2], bsdf.inputs["Base Color"])
+            return mat
+        mat, nt, bsdf = self._principled(name, (0.8, 0.8, 0.8), 0.5, 0.0)
+        attribute = nt.nodes.new("ShaderNodeAttribute")
+        attribute.attribute_name = "mesh_color"
+        nt.links.new(attribute.outputs["Color"], bsdf.inputs["Base Color"])
+        return mat
+
+    def _mesh_look_attributes(self, me, mesh) -> None:
+        """UVs (``UVMap``) or corner colours (``mesh_color``, linear) of a trimesh on a Blender mesh."""
+        import trimesh  # noqa: PLC0415
+
+        visual, faces = mesh.visual, np.asarray(mesh.faces)
+        if isinstance(visual, trimesh.visual.TextureVisuals):
+            if visual.uv is not None and len(visual.uv) == len(mesh.vertices):
+                layer = me.uv_layers.new(name="UVMap")
+                layer.data.foreach_set("uv", np.asarray(visual.uv, np.float32)[faces.ravel()].ravel())
+            return
+        if visual.kind == "face":
+            corner = np.repeat(np.asarray(visual.face_colors, np.float64), 3, axis=0)
+        else:
+            corner = np.asarray(visual.vertex_colors, np.float64)[faces.ravel()]
+        rgba = corner / 255.0
+        rgba[:, :3] = _srgb_to_linear(rgba[:, :3])
+        attribute = me.color_attributes.new("mesh_color", "FLOAT_COLOR", "CORNER")
+        attribute.data.foreach_set("color", rgba.astype(np.float32).ravel())
+
+    def _image_from_array(self, name: str, rgba: np.ndarray):
+        """A packed Blender image from an (H, W, 4) uint8 array (row 0 = top, as image files)."""
+        h, w = rgba.shape[:2]
+        image = self.bpy.data.images.new(name, width=w, height=h, alpha=True)
+        image.pixels.foreach_set((np.flipud(rgba).astype(np.float32) / 255.0).ravel())
+        image.pack()
+        return image
 
     def _print_color(self, nt, printed: dict):
         """(colour socket, band-mask socket or None) of a print in object (NOCS) coordinates."""
@@ -468,12 +534,18 @@ class Renderer:
         matrix[:3, :3] *= obj.scale
         materials = {}
         for part in obj.shape.parts:
-            look = obj.materials.get(part.role, obj.materials["body"])
-            key = part.role
-            if key not in materials:
-                materials[key] = self._look_material(f"{obj.model_name}_{key}", {**look, "size_m": obj.scale})
+            if part.own_look:  # a user mesh's own material, texture or colours
+                material = self._mesh_look_material(f"{obj.model_name}_{part.name}", part.mesh)
+            else:
+                look = obj.materials.get(part.role, obj.materials["body"])
+                key = part.role
+                if key not in materials:
+                    materials[key] = self._look_material(f"{obj.model_name}_{key}", {**look, "size_m": obj.scale})
+                material = materials[key]
             ob = self._mesh_object(f"{obj.inst_id}_{part.name}", part.mesh.vertices, part.mesh.faces,
-                                   materials[key], part.smooth)
+                                   material, part.smooth)
+            if part.own_look:
+                self._mesh_look_attributes(ob.data, part.mesh)
             ob.matrix_world = mathutils.Matrix(matrix.tolist())
             ob.pass_index = obj.inst_id + (HANDLE_OFFSET if part.role == "handle" else 0)
 

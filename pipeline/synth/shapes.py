@@ -50,6 +50,8 @@ class ShapePart:
     role: str
     mesh: trimesh.Trimesh
     smooth: bool = False
+    #: Render with the mesh's own material/texture/colours (``mesh.visual``) instead of a drawn look.
+    own_look: bool = False
 
 
 @dataclass
@@ -355,12 +357,62 @@ def make_distractor(rng: np.random.Generator, index: int) -> Shape:
 # --------------------------------------------------------------------------------------
 # User meshes
 # --------------------------------------------------------------------------------------
-def load_user_mesh(path: str | os.PathLike, category_name: str, diagonal: float | None = None) -> Shape:
+#: Handle faces: centroid farther from the body axis than the body wall by this much (NOCS units,
+#: unit box diagonal) on the +x side.
+HANDLE_MARGIN = 0.02
+#: Height bins of the body-radius profile used to find a mug handle.
+_PROFILE_BINS = 24
+
+
+def split_mug_handle(mesh: trimesh.Trimesh, margin: float = HANDLE_MARGIN) -> np.ndarray:
+    """Boolean per face: True for the handle of a mug mesh in the normalised mug frame.
+
+    Heuristic (a user mug arrives as one part): the body is (nearly) a surface of revolution
+    about the y axis and the handle sticks out towards +x (the canonical frame).  The body
+    radius profile r(y) is measured on the side away from the handle (vertices with x ≤ 0:
+    the largest distance from the y axis per height bin, empty bins interpolated); a face is
+    handle when its centroid lies at x > 0 and more than ``margin`` beyond r(y) from the axis.
+    Handle faces that touch the wall (the last millimetres of the attachment) count as body.
+    """
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    radial = np.hypot(v[:, 0], v[:, 2])
+    back = v[:, 0] <= 0.0
+    if back.sum() < 3:
+        return np.zeros(len(mesh.faces), dtype=bool)
+    lo, hi = v[:, 1].min(), v[:, 1].max()
+    edges = np.linspace(lo, hi, _PROFILE_BINS + 1)
+    which = np.clip(np.searchsorted(edges, v[back, 1], side="right") - 1, 0, _PROFILE_BINS - 1)
+    profile = np.full(_PROFILE_BINS, np.nan)
+    np.fmax.at(profile, which, radial[back])
+    centres = (edges[:-1] + edges[1:]) / 2
+    known = ~np.isnan(profile)
+    # A bin's radius is the larger of its own and its neighbours' (long wall triangles span bins).
+    profile = np.interp(centres, centres[known], profile[known])
+    profile = np.maximum(profile, np.maximum(np.r_[profile[0], profile[:-1]], np.r_[profile[1:], profile[-1]]))
+    c = v[mesh.faces].mean(axis=1)
+    wall = np.interp(c[:, 1], centres, profile)
+    return (c[:, 0] > 0.0) & (np.hypot(c[:, 0], c[:, 2]) > wall + margin)
+
+
+def _has_own_look(mesh: trimesh.Trimesh) -> bool:
+    """True when the file gave the mesh a texture, a material colour or vertex/face colours."""
+    visual = mesh.visual
+    if isinstance(visual, trimesh.visual.TextureVisuals):
+        return visual.material is not None
+    return bool(getattr(visual, "defined", False))
+
+
+def load_user_mesh(path: str | os.PathLike, category_name: str, diagonal: float | None = None,
+                   keep_materials: bool = True) -> Shape:
     """Load a user mesh (obj/glb/ply/...) and normalise it like the procedural shapes.
 
     The mesh must already be in the category's canonical orientation (y up; mug handle
     towards +x; camera lens and laptop screen towards +z).  ``diagonal`` (metres) defaults to
-    the category mean.
+    the category mean (:class:`~pipeline.synth.generate.ShapeLibrary` varies it ±20 % per
+    instance, as for procedural shapes).  A mug is split into body and handle parts
+    (:func:`split_mug_handle`), so its handle visibility is rendered like the procedural mugs';
+    a mug with no handle found at +x is refused.  With ``keep_materials`` the file's
+    material, texture or vertex colours are rendered (``ShapePart.own_look``).
     """
     cat = category(category_name)
     path = os.fspath(path)
@@ -369,8 +421,16 @@ def load_user_mesh(path: str | os.PathLike, category_name: str, diagonal: float 
     loaded = trimesh.load(path, force="mesh")
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise ValueError(f"{path}: contains no triangles")
-    parts = [ShapePart("body", "body", loaded)]
+    own = keep_materials and _has_own_look(loaded)
+    parts = [ShapePart("body", "body", loaded, own_look=own)]
     size = normalise_parts(parts, cat.name)
+    if cat.name == "mug":
+        handle = split_mug_handle(loaded)
+        if handle.sum() < 4:
+            raise ValueError(f"{path}: no mug handle found on the +x side (mugs must stand y up with the handle "
+                             f"towards +x)")
+        parts = [ShapePart("body", "body", loaded.submesh([np.flatnonzero(~handle)], append=True), own_look=own),
+                 ShapePart("handle", "handle", loaded.submesh([np.flatnonzero(handle)], append=True), own_look=own)]
     stem = os.path.splitext(os.path.basename(path))[0].replace(" ", "_")
     return Shape(f"{cat.name}_user_{stem}", cat.name, parts, size, {"path": path},
                  float(diagonal) if diagonal else mean_diagonal(cat.name))

@@ -160,3 +160,15 @@ def test_varied_images_have_the_labels_of_the_plain_ones(small_dataset, tmp_path
         copy = tmp_path / "copy"
         shutil.copytree(root, copy)
         generate(dataclasses.replace(varied, out=str(copy)))
+
+
+def test_a_varied_sequence_has_the_scene_and_camera_path_of_the_plain_one():
+    from pipeline.synth.sequence import SequenceConfig, build_scene
+
+    plain = SequenceConfig(out="unused", frames=5, seed=3, scene=SceneConfig(intrinsics=SMALL_CAMERA))
+    varied = dataclasses.replace(plain, scene=dataclasses.replace(plain.scene, appearance="varied"))
+    (spec_a, path_a), (spec_b, path_b) = build_scene(plain), build_scene(varied)
+    for Ta, Tb in zip(path_a, path_b):
+        np.testing.assert_array_equal(Ta, Tb)
+    assert [o.model_name for o in spec_a.objects] == [o.model_name for o in spec_b.objects]
+    assert spec_a.camera_effects is None and spec_b.camera_effects is not None
