@@ -8,8 +8,10 @@
    records the chunk as done.  Chunks are fixed by frame index, so a resumed run batches
    exactly as an uninterrupted one and produces the same numbers.  A frame that cannot be
    decoded (or whose detections do not fit it) is recorded as failed; the run goes on.
-3. **Post-process** from the caches (cheap, always redone): tracking, one metric scale per
-   track, optional smoothing, then ``poses.jsonl`` (through :mod:`lapose.formats.poses`),
+3. **Post-process** from the caches (cheap, always redone): tracking that repairs detector
+   noise (:func:`.tracking.track_objects`: duplicates merged, one category per track by vote,
+   short-lived and never-confident tracks dropped; an object whose detection was relabelled by
+   the vote is estimated again with its track's category), one metric scale per track, optional smoothing, then ``poses.jsonl`` (through :mod:`lapose.formats.poses`),
    the BOP/NOCS exports, overlays, the overlay video and the summary.
 """
 from __future__ import annotations
@@ -37,7 +39,7 @@ from .inputs import FrameReader, FrameReadError, FrameRef, frame_size, list_fram
 from .manifest import RunManifest, atomic_write_json, file_sha256, prepare_output
 from .scale import KnownSize, track_scale
 from .smoothing import smooth_track
-from .tracking import TrackerConfig, TrackInput, track_sequence
+from .tracking import TrackerConfig, TrackInput, merge_duplicates, track_objects
 
 LOG = logging.getLogger("lapose.run")
 
@@ -78,7 +80,8 @@ class RunConfig:
 
     ``object_sizes`` / ``track_sizes``: known sizes (see :mod:`.scale`); ``smooth_sigma``:
     Gaussian smoothing width in frames (0 = off); ``chunk_frames``: frames per batched model
-    call and per manifest update; ``min_score``: detections below it are dropped.
+    call and per manifest update; ``min_score``: a track is kept only if one of its detections reaches
+    it (detections down to ``tracker.low_score`` may continue such a track; lower ones are dropped).
     """
 
     input: str
@@ -367,6 +370,8 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         "scale_model": None if scale_checkpoint is None else {
             "path": os.path.abspath(scale_checkpoint), "sha256": file_sha256(scale_checkpoint)},
         "min_score": cfg.min_score,
+        "candidates": {"low_score": candidate_floor(cfg), "merge_iou": cfg.tracker.merge_iou,
+                       "merge_containment": cfg.tracker.merge_containment},
         "chunk_frames": cfg.chunk_frames,
         "batch_size": cfg.batch_size,
     }
@@ -438,7 +443,7 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
     summary.inference_seconds = time.perf_counter() - t_infer
 
     t_post = time.perf_counter()
-    frames_poses, n_tracks, extras, orders = build_poses(prep, manifest, out, model_info)
+    frames_poses, n_tracks, extras, orders = build_poses(prep, manifest, out, model_info, estimator)
     write_poses(out / "poses.jsonl", frames_poses)
     stage["write"] += time.perf_counter() - t_post
     t_exp = time.perf_counter()
@@ -453,6 +458,7 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
     summary.stage_seconds = {k: round(v, 3) for k, v in stage.items()}
     summary.seconds = time.perf_counter() - t_start
     _fill_counts(summary, manifest, prep)
+    summary.objects = sum(len(fp.instances) for fp in frames_poses)  # written, after tracking
     manifest.data["status"] = "complete_with_failures" if summary.failed else "complete"
     manifest.data["post_done"] = prep.post
     manifest.data["summary"] = {"frames": summary.frames, "done": summary.done, "objects": summary.objects,
@@ -470,6 +476,21 @@ def _fill_counts(summary: RunSummary, manifest: RunManifest, prep: PreparedRun) 
     summary.objects = sum(int(rec.get("objects", 0)) for rec in done)
     if summary.nothing_to_do and manifest.data.get("summary"):
         summary.tracks = int(manifest.data["summary"].get("tracks", 0))
+        summary.objects = int(manifest.data["summary"].get("objects", summary.objects))
+
+
+def candidate_floor(cfg: RunConfig) -> float:
+    """Least detection score that is posed at all: ``--min-score``, or the tracker's lower hysteresis score."""
+    return min(cfg.min_score, cfg.tracker.low_score)
+
+
+def _candidates(dets: list[InstanceDetection], cfg: RunConfig) -> list[InstanceDetection]:
+    """Detections of one frame worth posing: above :func:`candidate_floor`, duplicates of one object merged
+    (the same step as in tracking, done here so that no pose is computed for a duplicate)."""
+    dets = [d for d in dets if d.score >= candidate_floor(cfg)]
+    keep = merge_duplicates([TrackInput(d.class_id, d.bbox, d.mask, d.score) for d in dets], cfg.tracker.merge_iou,
+                            cfg.tracker.merge_containment)
+    return [dets[i] for i in keep]
 
 
 def _process_chunk(prep: PreparedRun, refs: list[FrameRef], reader: FrameReader, estimator: Estimator,
@@ -498,7 +519,7 @@ def _process_chunk(prep: PreparedRun, refs: list[FrameRef], reader: FrameReader,
         kept = []
         for item in ok:
             ref, rgb = item[0], item[1]
-            dets = [d for d in prep.detections.for_frame(ref) if d.score >= cfg.min_score]
+            dets = _candidates(prep.detections.for_frame(ref), cfg)
             bad = [d for d in dets if d.mask.shape != rgb.shape[:2]]
             if bad:
                 msg = (f"detection masks are {bad[0].mask.shape[1]}x{bad[0].mask.shape[0]} but the frame is "
@@ -510,8 +531,7 @@ def _process_chunk(prep: PreparedRun, refs: list[FrameRef], reader: FrameReader,
             per_frame_dets.append(dets)
         ok = kept
     elif ok:
-        per_frame_dets = [[d for d in dets if d.score >= cfg.min_score]
-                          for dets in detector.detect([item[1] for item in ok])]
+        per_frame_dets = [_candidates(dets, cfg) for dets in detector.detect([item[1] for item in ok])]
     t_detect = time.perf_counter() - t0
     stage["detect"] += t_detect
 
@@ -558,12 +578,14 @@ def _rel_image(ref: FrameRef, out: Path) -> str:
         return path
 
 
-def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
-                model_info: ModelInfo) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]]]:
+def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info: ModelInfo,
+                estimator: Estimator) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]]]:
     """Tracking, per-track scale and smoothing over the cached frames → one FramePoses per frame.
 
-    Also returns the NOCS pass-through fields per frame and, per frame, the cache index of
-    each written instance (instances are written sorted by track id).
+    Detections whose category the track vote changed are posed again by ``estimator`` with the
+    track's category (the pose network is category-aware).  Also returns the NOCS pass-through
+    fields per frame and, per frame, the cache index of each written instance (instances are
+    written sorted by track id).
     """
     cfg = prep.config
     cached = {}
@@ -581,22 +603,31 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
         masks = c.masks(step)
         inputs.append([TrackInput(int(cid), c.bboxes[i], masks[i], float(c.scores[i]))
                        for i, cid in enumerate(c.class_ids)])
-    ids = track_sequence(inputs, [r.index for r in done], cfg.tracker)
+    result = track_objects(inputs, [r.index for r in done], cfg.tracker, cfg.min_score)
+    ids = result.ids
+    if any(result.dropped.values()):
+        LOG.info("tracking: %d tracks; dropped detections: %s", result.tracks,
+                 ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in result.dropped.items() if v))
 
     # Gather per-track observations in frame order.
     tracks: dict[int, list[tuple[int, int]]] = {}
     for r, frame_ids in zip(done, ids):
         for i, tid in enumerate(frame_ids):
-            tracks.setdefault(tid, []).append((r.index, i))
+            if tid is not None:
+                tracks.setdefault(tid, []).append((r.index, i))
+    relabelled = [(f, i, result.categories[tid]) for tid, obs in tracks.items() for f, i in obs
+                  if int(cached[f].class_ids[i]) != result.categories[tid]]
+    redone = _repose(prep, estimator, cached, relabelled)
+    pose = lambda f, i: redone.get((f, i)) or (cached[f].R[i], cached[f].t_norm[i], cached[f].s_norm[i],  # noqa: E731
+                                               float(cached[f].d[i]), _cached_uncertainty(cached[f], i))
     poses_by_obs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float, dict]] = {}
     for tid, obs in tracks.items():
-        c0 = cached[obs[0][0]]
-        cat_name = category(int(c0.class_ids[obs[0][1]])).name
-        d_frames = np.array([cached[f].d[i] for f, i in obs])
-        s_frames = np.array([cached[f].s_norm[i] for f, i in obs])
+        cat_name = category(result.categories[tid]).name
+        d_frames = np.array([pose(f, i)[3] for f, i in obs])
+        s_frames = np.array([pose(f, i)[2] for f, i in obs])
         scale = track_scale(tid, cat_name, d_frames, s_frames, cfg.object_sizes, cfg.track_sizes)
-        R = np.array([cached[f].R[i] for f, i in obs])
-        t_norm = np.array([cached[f].t_norm[i] for f, i in obs])
+        R = np.array([pose(f, i)[0] for f, i in obs])
+        t_norm = np.array([pose(f, i)[1] for f, i in obs])
         if cfg.smooth_sigma > 0:
             R, t_norm = smooth_track(np.array([f for f, _ in obs]), R, t_norm, cfg.smooth_sigma,
                                      is_symmetric(cat_name))
@@ -604,11 +635,14 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
             if not (np.all(np.isfinite(R[k])) and np.all(np.isfinite(t_norm[k]))):
                 LOG.warning("frame %d: dropping a %s whose predicted pose is not finite", f, cat_name)
                 continue
-            d_frame = float(cached[f].d[i])
+            d_frame = pose(f, i)[3]
             info = {"d_frame": d_frame if np.isfinite(d_frame) else None, "scale_source": scale.source,
                     "scale_spread": None if not np.isfinite(scale.spread) else round(scale.spread, 6),
                     "track_frames": scale.frames}
-            poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info)
+            detected = int(cached[f].class_ids[i])
+            if detected != result.categories[tid]:
+                info["detected_category"] = category(detected).name  # relabelled by the track's vote
+            poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info, pose(f, i)[4])
 
     frames_out: list[FramePoses] = []
     extras: dict[int, dict] = {}
@@ -632,10 +666,9 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
                        key=lambda i: tracks_ids[ref.index][i])
         for i in order:
             tid = tracks_ids[ref.index][i]
-            R, t_norm, s_norm, d, info = poses_by_obs[(ref.index, i)]
-            unc = {s: float(c.uncertainty[i, j]) for j, s in enumerate(c.streams) if np.isfinite(c.uncertainty[i, j])}
+            R, t_norm, s_norm, d, info, unc = poses_by_obs[(ref.index, i)]
             instances.append(PoseInstance(
-                track_id=tid, category=category(int(c.class_ids[i])).name, R=R, t_norm=t_norm, s_norm=s_norm,
+                track_id=tid, category=category(result.categories[tid]).name, R=R, t_norm=t_norm, s_norm=s_norm,
                 d=d, score=float(np.clip(c.scores[i], 0.0, 1.0)), bbox=c.bboxes[i].astype(np.float64),
                 uncertainty=unc or None, source="model", model=model_info, extra=info))
         record = FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], instances, ref.video_frame,
@@ -653,6 +686,53 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path,
         if prep.detections is not None:
             extras[ref.index] = prep.detections.extras_for(ref)
     return frames_out, len(tracks), extras, orders
+
+
+def _cached_uncertainty(c: _Cached, i: int) -> dict[str, float]:
+    return {s: float(c.uncertainty[i, j]) for j, s in enumerate(c.streams) if np.isfinite(c.uncertainty[i, j])}
+
+
+def _repose(prep: PreparedRun, estimator: Estimator, cached: dict[int, _Cached],
+            items: list[tuple[int, int, int]]) -> dict[tuple[int, int], tuple]:
+    """Pose again the cached detections ``(frame, index, class_id)`` with a new category.
+
+    Returns ``(frame, index) → (R, t_norm, s_norm, d, uncertainty)``; a frame that can no longer be read
+    keeps its cached poses (a warning says so).
+    """
+    if not items:
+        return {}
+    refs = {r.index: r for r in prep.frames}
+    by_frame: dict[int, list[tuple[int, int]]] = {}
+    for f, i, cid in items:
+        by_frame.setdefault(f, []).append((i, cid))
+    out: dict[tuple[int, int], tuple] = {}
+    frames = sorted(by_frame)
+    chunk = prep.config.chunk_frames
+    with FrameReader() as reader:
+        for start in range(0, len(frames), chunk):
+            batch, keys = [], []
+            for f in frames[start:start + chunk]:
+                c = cached[f]
+                try:
+                    rgb = reader.read(refs[f])
+                except FrameReadError as exc:
+                    LOG.warning("frame %s: cannot re-read it to pose relabelled objects (%s); cached poses kept",
+                                refs[f].label, exc)
+                    continue
+                intr = prep.camera.for_frame(refs[f].name, refs[f].index)
+                masks = c.masks()
+                dets = [_to_model_detection(InstanceDetection(cid, c.bboxes[i], masks[i], float(c.scores[i])))
+                        for i, cid in by_frame[f]]
+                batch.append((rgb, intr, dets))
+                keys.append([(f, i) for i, _ in by_frame[f]])
+            if not batch:
+                continue
+            for frame_keys, poses in zip(keys, estimator.predict(batch)):
+                for key, p in zip(frame_keys, poses):
+                    out[key] = (np.asarray(p.R, np.float64), np.asarray(p.t_norm, np.float64),
+                                np.asarray(p.s_norm, np.float64), float(p.d),
+                                {k: float(v) for k, v in (p.uncertainty or {}).items() if np.isfinite(v)})
+    return out
 
 
 def write_exports(prep: PreparedRun, manifest: RunManifest, out: Path, frames_poses: list[FramePoses],

@@ -5,7 +5,7 @@ import pytest
 from lapose.geometry import closest_y_symmetric_rotation, geodesic_angle_deg, rot_x, rot_y, rot_z
 from pipeline.run.scale import KnownSize, parse_object_sizes, parse_track_sizes, track_scale
 from pipeline.run.smoothing import align_about_y, smooth_track
-from pipeline.run.tracking import TrackerConfig, TrackInput, track_sequence
+from pipeline.run.tracking import TrackerConfig, TrackInput, merge_duplicates, track_objects, track_sequence
 
 
 def _box(x, y, cid=1, w=20, h=20, score=1.0):
@@ -43,6 +43,58 @@ def test_masks_are_used_when_present():
     box = np.array([0, 0, 20, 20])
     frames = [[TrackInput(1, box, a), TrackInput(1, box, b)], [TrackInput(1, box, b), TrackInput(1, box, a)]]
     assert track_sequence(frames) == [[1, 2], [2, 1]]  # identical boxes, told apart by masks
+
+
+def _mask_box(x, y, cid, score, w=20, h=20, size=(100, 200)):
+    mask = np.zeros(size, bool)
+    mask[y:y + h, x:x + w] = True
+    return TrackInput(cid, np.array([y, x, y + h, x + w]), mask, score)
+
+
+def test_duplicates_of_one_object_are_merged_whatever_their_category():
+    """A bowl also found as a bottle (mask IoU 0.8) and a part of it found as a can (inside it): one object."""
+    bowl, bottle = _mask_box(10, 10, 2, 0.9), _mask_box(12, 10, 1, 0.7)
+    part, neighbour = _mask_box(14, 14, 4, 0.5, w=8, h=8), _mask_box(60, 10, 6, 0.4)
+    assert merge_duplicates([bottle, bowl, part, neighbour], 0.5, 0.7) == [1, 3]  # best score wins
+    assert merge_duplicates([bottle, bowl], 0.9, 1.0) == [0, 1]  # below both thresholds: two objects
+    result = track_objects([[bottle, bowl, part, neighbour]] * 4, min_score=0.3)
+    assert result.tracks == 2 and result.dropped["duplicate"] == 8
+    assert result.ids[0] == [None, 1, None, 2] and result.categories == {1: 2, 2: 6}
+
+
+def test_track_category_by_score_vote_across_detector_flips():
+    """A camera seen as a can in two frames of five stays one camera track."""
+    frames = [[_mask_box(10 + i, 10, 3 if i not in (1, 3) else 4, 0.6)] for i in range(5)]
+    result = track_objects(frames, min_score=0.3)
+    assert [f[0] for f in result.ids] == [1] * 5 and result.categories == {1: 3}
+    # Summed score decides: three weak cans lose to two confident cameras.
+    frames = [[_mask_box(10, 10, cid, score)] for cid, score in [(4, 0.3), (3, 0.9), (4, 0.3), (3, 0.9), (4, 0.3)]]
+    assert track_objects(frames, min_score=0.3).categories == {1: 3}
+
+
+def test_hysteresis_keeps_a_weakly_seen_object_and_drops_one_never_confident():
+    seen = [0.1, 0.2, 0.5, 0.2, 0.06, 0.2]  # reaches --min-score 0.3 once
+    never = [0.2] * 6
+    frames = [[_mask_box(10, 10, 6, a), _mask_box(100, 50, 1, b)] for a, b in zip(seen, never)]
+    result = track_objects(frames, config=TrackerConfig(low_score=0.05), min_score=0.3)
+    assert [f for f in result.ids] == [[1, None]] * 6 and result.dropped["unconfirmed"] == 6
+    # Below the lower score a detection is not used at all (the frame is a gap in the track).
+    strict = track_objects(frames, config=TrackerConfig(low_score=0.15), min_score=0.3)
+    assert [f[0] for f in strict.ids] == [None, 1, 1, 1, None, 1] and strict.dropped["below_low_score"] == 2
+    # --min-score 0 (detections files, GT masks): every detection counts.
+    assert track_objects(frames, min_score=0.0).tracks == 2
+
+
+def test_short_lived_tracks_are_dropped_unless_the_sequence_is_short():
+    frames = [[_mask_box(10 + i, 10, 2, 0.9)] for i in range(8)]
+    frames[4] = frames[4] + [_mask_box(150, 60, 4, 0.8)]  # a one-frame false positive
+    result = track_objects(frames, min_score=0.3)
+    assert result.tracks == 1 and result.ids[4] == [1, None] and result.dropped["short"] == 1
+    assert track_objects(frames, config=TrackerConfig(min_track_frames=1), min_score=0.3).tracks == 2
+    single = track_objects([[_mask_box(10, 10, 2, 0.9)]], min_score=0.3)  # one photo: its objects stay
+    assert single.tracks == 1
+    with pytest.raises(ValueError, match="min_track_frames"):
+        TrackerConfig(min_track_frames=0)
 
 
 def test_size_options_parse_and_reject():
@@ -115,3 +167,65 @@ def test_unusable_scale_net_outputs_fall_back_to_category_mean():
     assert scale.source == "category_mean" and scale.d * np.linalg.norm(scale.s_norm) == pytest.approx(mean_diagonal("mug"))
     mixed = track_scale(1, "mug", np.array([-0.04, 0.2, 0.22]), np.array([[0.6, 0.7, 0.4], [-1, 1, 1], [0.6, 0.7, 0.4]]))
     assert mixed.d == pytest.approx(0.21) and np.all(mixed.s_norm > 0)
+
+
+class _FlippingDetector:
+    """Finds the sequence's bottle (class 1) as a can (class 4) in frames 1 and 3, adds a duplicate of the mug
+    as a bowl (not in frame 2, where the mug alone scores below --min-score) and a one-frame false positive in frame 4."""
+
+    def __init__(self, masks):
+        self.masks, self.frame = masks, 0
+
+    def detect(self, images):
+        from pipeline.run.detections import InstanceDetection
+        from lapose.geometry import mask_to_bbox
+
+        out = []
+        for _ in images:
+            bottle, mug = self.masks[self.frame]
+            dets = [InstanceDetection(4 if self.frame in (1, 3) else 1, mask_to_bbox(bottle), bottle, 0.8),
+                    InstanceDetection(6, mask_to_bbox(mug), mug, 0.15 if self.frame == 2 else 0.9)]
+            if self.frame != 2:
+                dets.append(InstanceDetection(2, mask_to_bbox(mug), mug, 0.5))
+            if self.frame == 4:
+                fp = np.zeros_like(bottle)
+                fp[100:115, 120:150] = True
+                dets.append(InstanceDetection(5, mask_to_bbox(fp), fp, 0.7))
+            out.append(dets)
+            self.frame += 1
+        return out
+
+
+class _RecordingEstimator:
+    """Wraps the real estimator and records the categories it was asked to pose, per call."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, []
+        self.model_id, self.version = inner.model_id, inner.version
+
+    def predict(self, frames):
+        self.calls.append([[d.class_id for d in dets] for _, _, dets in frames])
+        return self.inner.predict(frames)
+
+
+def test_run_repairs_detector_noise_and_reposes_relabelled_objects(tmp_path, seq_factory, tiny_checkpoint):
+    from lapose.formats.poses import read_poses
+    from lapose.model.inference import PoseEstimator
+    from pipeline.run.runner import RunConfig, run_pipeline
+
+    seq = seq_factory(tmp_path, frames=6)
+    estimator = _RecordingEstimator(PoseEstimator.from_checkpoint(tiny_checkpoint))
+    cfg = RunConfig(input=str(seq["frames"]), out=str(tmp_path / "out"), min_score=0.3, chunk_frames=8,
+                    overlays=False, progress="none")
+    summary = run_pipeline(cfg, estimator=estimator, detector=_FlippingDetector(seq["masks"]))
+    assert summary.tracks == 2 and summary.objects == 12 and not summary.failed
+    frames = read_poses(tmp_path / "out" / "poses.jsonl")
+    for fp in frames:
+        assert [(i.track_id, i.category) for i in fp.instances] == [(1, "mug"), (2, "bottle")]  # ids by score
+    assert frames[1].instances[1].extra["detected_category"] == "can"
+    assert "detected_category" not in frames[0].instances[1].extra
+    assert frames[2].instances[0].score == pytest.approx(0.15)  # kept by hysteresis
+    # The chunk posed each frame's objects once (the bowl duplicate merged away, not posed); then only the two
+    # relabelled cans were posed again, as bottles.
+    first, again = estimator.calls
+    assert [len(f) for f in first] == [2, 2, 2, 2, 3, 2] and again == [[1], [1]]
