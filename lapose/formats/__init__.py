@@ -5,6 +5,8 @@
 * :mod:`.nocs_dataset` — the NOCS CAMERA25/REAL275 per-image layout (color, coord, mask,
   depth, meta, label pkl, list files, ``camera.json``; docs/data_generator.md).
 * :mod:`.nocs_results` — NOCS-format results pkls consumed by the metrics (docs/metrics.md).
+* :mod:`.check_set` — ``boxes.json`` of a real-photo check set (hand-drawn boxes per photo,
+  with source and licence; ``examples/real_photos/``).
 * :mod:`.png` — a numpy PNG writer for code that runs without OpenCV (the add-on).
 
 Import the module you need (``from lapose.formats import poses``); this package imports nothing.
