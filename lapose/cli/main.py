@@ -14,6 +14,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "lapose.cli.addon",
     "lapose.cli.run",
     "lapose.cli.export",
+    "lapose.cli.batch",
     "lapose.cli.metrics",
     "lapose.cli.train",
     "lapose.cli.eval",

@@ -23,45 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="folder of frames (PNG/JPEG/EXR/TIFF), a video file, or a quoted glob "
                         "(default: the bundled sample sequence)")
     p.add_argument("--out", help=f"output folder, everything is written under it (default for the sample: {SAMPLE_OUT})")
-    p.add_argument("--ckpt", help="LaPose checkpoint (default: the bundled models/ default)")
-    p.add_argument("--scale-ckpt", help="separate scale-net checkpoint, if the pose checkpoint has none")
-    cam = p.add_argument_group("camera (one of; default: camera.json or scene_camera.json beside the frames)")
-    cam.add_argument("--camera", help="camera.json (K, width, height), BOP camera.json or scene_camera.json")
-    cam.add_argument("--fov", type=float, help="horizontal field of view in degrees, for unknown intrinsics")
-    det = p.add_argument_group("detections (one of; default: the bundled detector)")
-    det.add_argument("--detections", help="COCO instance JSON with masks, or NOCS/DualPoseNet results pkl(s)")
-    det.add_argument("--detector", help="instance-segmentation checkpoint from `lapose train-detector`")
-    det.add_argument("--gt-masks", action="store_true",
-                     help="use the ground-truth masks of a generated (NOCS-layout) sequence as detections")
-    det.add_argument("--min-score", type=float, default=None,
-                     help="drop detections below this score (default: 0 for files and GT masks, 0.3 for the detector)")
-    sc = p.add_argument_group("metric scale and smoothing")
-    sc.add_argument("--object-size", action="append", metavar="CATEGORY[.AXIS]=METRES",
-                    help="known size for every object of a category: box diagonal (mug=0.17) or one extent "
-                         "along an object axis (mug.y=0.095 = 9.5 cm tall); repeatable")
-    sc.add_argument("--track-size", action="append", metavar="TRACK_ID[.AXIS]=METRES",
-                    help="known size of one track (ids from poses.jsonl); repeatable")
-    sc.add_argument("--smooth", type=float, default=0.0, metavar="SIGMA_FRAMES",
-                    help="temporal smoothing width in frames (0 = off); symmetric objects keep free spin")
-    out = p.add_argument_group("outputs")
-    out.add_argument("--no-overlays", action="store_true", help="skip overlay images and video")
-    out.add_argument("--no-video", action="store_true", help="skip the overlay video")
-    out.add_argument("--heatmap", action="store_true", help="also write σ² heat-map overlays (heatmaps/)")
-    out.add_argument("--fps", type=float, help="overlay video frame rate (default: the video's, or 10)")
-    out.add_argument("--bop-scene-id", type=int, default=0, help="scene_id column of the BOP CSV")
-    out.add_argument("--blend", action="store_true",
-                     help="also save OUT/scene.blend, the Blender add-on's AR-preview scene (needs bpy; "
-                          "on by default for the bundled sample)")
-    st = p.add_argument_group("run control")
-    st.add_argument("--resume", action="store_true", help="finish an interrupted run (redoes unfinished and failed frames)")
-    st.add_argument("--overwrite", action="store_true", help="delete this run's previous outputs in --out and start afresh")
-    st.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0 (default cpu)")
-    st.add_argument("--batch-size", type=int, default=16, help="objects per model forward pass")
-    st.add_argument("--threads", type=int, default=None,
-                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy shared machine)")
-    st.add_argument("--chunk-frames", type=int, default=8, help="frames batched together per model call")
-    st.add_argument("--progress", choices=("auto", "bar", "log", "none"), default="auto",
-                    help="progress display (auto: a bar on a terminal, log lines otherwise)")
+    add_run_options(p)
     p.set_defaults(func=run_command)
 
     t = subparsers.add_parser(
@@ -101,6 +63,56 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--device", default="cpu")
     e.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     e.set_defaults(func=eval_detector_command)
+
+
+def add_run_options(p: argparse.ArgumentParser, batch: bool = False) -> None:
+    """The options of ``lapose run`` after INPUT and --out (shared with ``lapose batch``, which
+    leaves out the per-sequence --detections, --blend and --resume)."""
+    p.add_argument("--ckpt", help="LaPose checkpoint (default: the bundled models/ default)")
+    p.add_argument("--scale-ckpt", help="separate scale-net checkpoint, if the pose checkpoint has none")
+    cam = p.add_argument_group("camera (one of; default: camera.json or scene_camera.json beside the frames)")
+    cam.add_argument("--camera", help="camera.json (K, width, height), BOP camera.json or scene_camera.json")
+    cam.add_argument("--fov", type=float, help="horizontal field of view in degrees, for unknown intrinsics")
+    det = p.add_argument_group("detections (one of; default: the bundled detector)")
+    if not batch:  # a detections file describes the frames of one sequence
+        det.add_argument("--detections", help="COCO instance JSON with masks, or NOCS/DualPoseNet results pkl(s)")
+    det.add_argument("--detector", help="instance-segmentation checkpoint from `lapose train-detector`")
+    det.add_argument("--gt-masks", action="store_true",
+                     help="use the ground-truth masks of a generated (NOCS-layout) sequence as detections")
+    det.add_argument("--min-score", type=float, default=None,
+                     help="drop detections below this score (default: 0 for files and GT masks, 0.3 for the detector)")
+    sc = p.add_argument_group("metric scale and smoothing")
+    sc.add_argument("--object-size", action="append", metavar="CATEGORY[.AXIS]=METRES",
+                    help="known size for every object of a category: box diagonal (mug=0.17) or one extent "
+                         "along an object axis (mug.y=0.095 = 9.5 cm tall); repeatable")
+    sc.add_argument("--track-size", action="append", metavar="TRACK_ID[.AXIS]=METRES",
+                    help="known size of one track (ids from poses.jsonl); repeatable")
+    sc.add_argument("--smooth", type=float, default=0.0, metavar="SIGMA_FRAMES",
+                    help="temporal smoothing width in frames (0 = off); symmetric objects keep free spin")
+    out = p.add_argument_group("outputs")
+    out.add_argument("--no-overlays", action="store_true", help="skip overlay images and video")
+    out.add_argument("--no-video", action="store_true", help="skip the overlay video")
+    out.add_argument("--heatmap", action="store_true", help="also write σ² heat-map overlays (heatmaps/)")
+    out.add_argument("--fps", type=float, help="overlay video frame rate (default: the video's, or 10)")
+    out.add_argument("--bop-scene-id", type=int, default=0, help="scene_id column of the BOP CSV")
+    if not batch:
+        out.add_argument("--blend", action="store_true",
+                         help="also save OUT/scene.blend, the Blender add-on's AR-preview scene (needs bpy; "
+                              "on by default for the bundled sample)")
+    st = p.add_argument_group("run control")
+    if not batch:  # a batch always resumes
+        st.add_argument("--resume", action="store_true",
+                        help="finish an interrupted run (redoes unfinished and failed frames)")
+    st.add_argument("--overwrite", action="store_true", help="delete this run's previous outputs in --out and start afresh")
+    st.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0 (default cpu)")
+    st.add_argument("--batch-size", type=int, default=16, help="objects per model forward pass")
+    st.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: torch's choice; 1 is faster on a busy shared machine)")
+    st.add_argument("--chunk-frames", type=int, default=8, help="frames batched together per model call")
+    st.add_argument("--progress", choices=("auto", "bar", "log", "none"), default="auto",
+                    help="progress display (auto: a bar on a terminal, log lines otherwise)")
+    if batch:
+        p.set_defaults(detections=None, blend=False, resume=True)
 
 
 def _setup_logging() -> None:

@@ -385,51 +385,55 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
                        inference, post)
 
 
+@dataclass
+class OpenRun:
+    """A run between :func:`open_run` (OUT prepared, work listed) and :func:`finish_run` (outputs written).
+
+    ``todo``: (chunk index, frames of the chunk still to infer); ``stage``: seconds per stage so far.
+    """
+
+    prep: PreparedRun
+    manifest: RunManifest
+    out: Path
+    summary: RunSummary
+    todo: list[tuple[int, list[FrameRef]]]
+    resumed: bool
+    stage: dict[str, float]
+    t_start: float
+
+    @property
+    def remaining(self) -> int:
+        return sum(len(c) for _, c in self.todo)
+
+
 def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
                  detector: InstanceDetector | None = None,
                  should_stop: Callable[[int], bool] | None = None) -> RunSummary:
     """Run ``lapose run`` end to end; returns the summary (``summary.failed`` non-empty → exit 1).
 
-    ``estimator`` / ``detector`` override the checkpoints (tests, benchmarks);
-    ``should_stop(chunk_index)`` lets tests interrupt after a chunk.
+    ``estimator`` / ``detector`` override the checkpoints (tests, benchmarks, ``lapose batch``
+    loading them once for many sequences); ``should_stop(chunk_index)`` lets tests interrupt
+    after a chunk.
     """
     t_start = time.perf_counter()
     prep = prepare_run(cfg)
-    out = Path(cfg.out)
     # Load models before touching OUT, so a wrong checkpoint leaves nothing behind.
     if estimator is None:
         estimator = load_estimator(prep.checkpoint, prep.scale_checkpoint, cfg.device, cfg.batch_size)
     if prep.detections is None and detector is None:
         detector = load_detector(prep.detector_checkpoint, cfg.device)
-    frame_inputs = [{"index": r.index, "image": r.label} for r in prep.frames]
-    manifest, resumed = prepare_output(out, prep.inference, prep.post, frame_inputs, __version__,
-                                       cfg.resume, cfg.overwrite)
-    summary = RunSummary(out=str(out), frames=len(prep.frames))
-    stage = {"decode": 0.0, "detect": 0.0, "pose": 0.0, "write": 0.0}
-
-    chunk = cfg.chunk_frames
-    chunks = [prep.frames[i:i + chunk] for i in range(0, len(prep.frames), chunk)]
-    todo = [(k, [r for r in c if not manifest.is_done(r.index)]) for k, c in enumerate(chunks)]
-    todo = [(k, c) for k, c in todo if c]
-    remaining = sum(len(c) for _, c in todo)
-    if resumed and not todo and manifest.data.get("status", "").startswith("complete") \
-            and manifest.data.get("post_done") == prep.post:
-        LOG.info("the run in %s is already complete; nothing to do (use --overwrite to redo it)", out)
-        summary.nothing_to_do = True
-        _fill_counts(summary, manifest, prep)
-        return summary
-    if resumed:
-        LOG.info("resuming %s: %d of %d frames left", out, remaining, len(prep.frames))
-    progress = Progress(remaining, cfg.progress)
-    model_info = ModelInfo(str(getattr(estimator, "model_id", Path(prep.checkpoint).stem)),
-                           str(getattr(estimator, "version", __version__)))
+    run = open_run(prep, t_start)
+    if run.summary.nothing_to_do:
+        return run.summary
+    summary, stage, manifest, out = run.summary, run.stage, run.manifest, run.out
+    progress = Progress(run.remaining, cfg.progress)
     reader = FrameReader()
     t_infer = time.perf_counter()
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     try:
         with logging_redirect_tqdm(loggers=[logging.getLogger("lapose")]):  # warnings do not break the bar
-            for k, refs in todo:
+            for k, refs in run.todo:
                 if should_stop is not None and should_stop(k):
                     raise KeyboardInterrupt
                 n_obj = _process_chunk(prep, refs, reader, estimator, detector, manifest, out, stage)
@@ -441,7 +445,47 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
         reader.close()
         progress.close()
     summary.inference_seconds = time.perf_counter() - t_infer
+    return finish_run(run, model_info_of(estimator, prep))
 
+
+def model_info_of(estimator: Estimator, prep: PreparedRun) -> ModelInfo:
+    """The ``model`` field written with every instance."""
+    return ModelInfo(str(getattr(estimator, "model_id", Path(prep.checkpoint).stem)),
+                     str(getattr(estimator, "version", __version__)))
+
+
+def open_run(prep: PreparedRun, t_start: float | None = None) -> OpenRun:
+    """Prepare OUT for ``prep`` (new, resumed or overwritten: :func:`.manifest.prepare_output`) and list
+    the chunks still to infer.  ``summary.nothing_to_do`` is set when a resumed run is already complete."""
+    cfg = prep.config
+    out = Path(cfg.out)
+    frame_inputs = [{"index": r.index, "image": r.label} for r in prep.frames]
+    manifest, resumed = prepare_output(out, prep.inference, prep.post, frame_inputs, __version__,
+                                       cfg.resume, cfg.overwrite)
+    summary = RunSummary(out=str(out), frames=len(prep.frames))
+    stage = {"decode": 0.0, "detect": 0.0, "pose": 0.0, "write": 0.0}
+
+    chunk = cfg.chunk_frames
+    chunks = [prep.frames[i:i + chunk] for i in range(0, len(prep.frames), chunk)]
+    todo = [(k, [r for r in c if not manifest.is_done(r.index)]) for k, c in enumerate(chunks)]
+    todo = [(k, c) for k, c in todo if c]
+    run = OpenRun(prep, manifest, out, summary, todo, resumed, stage,
+                  time.perf_counter() if t_start is None else t_start)
+    if resumed and not todo and manifest.data.get("status", "").startswith("complete") \
+            and manifest.data.get("post_done") == prep.post:
+        LOG.info("the run in %s is already complete; nothing to do (use --overwrite to redo it)", out)
+        summary.nothing_to_do = True
+        _fill_counts(summary, manifest, prep)
+    elif resumed:
+        LOG.info("resuming %s: %d of %d frames left", out, run.remaining, len(prep.frames))
+    return run
+
+
+def finish_run(run: OpenRun, model_info: ModelInfo) -> RunSummary:
+    """The post stage from the frame caches: tracking, scale, smoothing, poses.jsonl, exports,
+    overlays, summary.json; marks the manifest complete.  Returns the run's summary."""
+    prep, manifest, out, summary, stage = run.prep, run.manifest, run.out, run.summary, run.stage
+    cfg = prep.config
     t_post = time.perf_counter()
     frames_poses, n_tracks, extras, orders = build_poses(prep, manifest, out, model_info, estimator)
     write_poses(out / "poses.jsonl", frames_poses)
@@ -456,7 +500,7 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
 
     summary.tracks = n_tracks
     summary.stage_seconds = {k: round(v, 3) for k, v in stage.items()}
-    summary.seconds = time.perf_counter() - t_start
+    summary.seconds = time.perf_counter() - run.t_start
     _fill_counts(summary, manifest, prep)
     summary.objects = sum(len(fp.instances) for fp in frames_poses)  # written, after tracking
     manifest.data["status"] = "complete_with_failures" if summary.failed else "complete"
