@@ -23,9 +23,10 @@ if TYPE_CHECKING:  # for annotations only; never imported at run time here
     from lapose.formats.poses import FramePoses
     from lapose.geometry.camera import Intrinsics
     from lapose.model.inference import Detection, PoseEstimator, PoseResult
+    from pipeline.batch import BatchReport
     from pipeline.run.runner import RunSummary
 
-__all__ = ["load_estimator", "estimate_poses", "run_sequence", "read_poses", "write_poses", "read_camera",
+__all__ = ["load_estimator", "estimate_poses", "run_sequence", "run_batch", "read_poses", "write_poses", "read_camera",
            "evaluate_results", "generate_dataset", "render_sequence", "build_addon", "preview_scene"]
 
 
@@ -103,19 +104,44 @@ def run_sequence(input: str | os.PathLike, out: str | os.PathLike, **options: An
     from pipeline.run.runner import run_pipeline
 
     args = _run_parser().parse_args(["run", os.fspath(input), "--out", os.fspath(out)])
-    known = set(vars(args)) - {"command", "func", "input", "out"}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise ValueError(f"run_sequence: unknown option(s) {', '.join(unknown)}; "
-                         f"expected some of {', '.join(sorted(known))}")
-    for name, value in options.items():
-        setattr(args, name, value)
-    if args.threads is not None:
-        raise ValueError("run_sequence: set torch threads in your script (torch.set_num_threads), not threads=")
+    _set_options(args, options, "run_sequence", {"input", "out"})
     summary = run_pipeline(run_cli.config_from_args(args))
     if args.blend and summary.done:
         run_cli.write_blend(os.fspath(out))
     return summary
+
+
+def _set_options(args: argparse.Namespace, options: Mapping[str, Any], caller: str, positional: set[str]) -> None:
+    """Put keyword ``options`` on parsed CLI ``args`` (their argparse names), refusing unknown ones."""
+    known = set(vars(args)) - {"command", "func"} - positional
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"{caller}: unknown option(s) {', '.join(unknown)}; expected some of {', '.join(sorted(known))}")
+    for name, value in options.items():
+        setattr(args, name, value)
+    if getattr(args, "threads", None) is not None:
+        raise ValueError(f"{caller}: set torch threads in your script (torch.set_num_threads), not threads=")
+
+
+def run_batch(sequences: Iterable[str | os.PathLike | tuple[str, str | os.PathLike]], out: str | os.PathLike,
+              **options: Any) -> "BatchReport":
+    """``lapose batch SEQUENCES --out OUT`` from Python; returns the :class:`pipeline.batch.BatchReport`.
+
+    ``sequences``: paths (named after their folder) or ``(name, path)`` pairs.  ``options``: ``lapose
+    batch``'s options under their argparse names, e.g. ``engine="ray"``, ``workers=2``,
+    ``address="head:6379"``, ``gt_masks=True``, ``ckpt="model.pt"``, ``progress="none"``.
+    ``report.ok`` is False when a sequence failed; ``report.table()`` is the printed summary.
+    Delegates to :func:`lapose.cli.batch.batch_config_from_args` and :func:`pipeline.batch.run_batch`.
+    """
+    from lapose.cli import batch as batch_cli
+    from pipeline.batch import run_batch as run
+
+    parser = argparse.ArgumentParser(prog="lapose")
+    batch_cli.register(parser.add_subparsers(dest="command"))
+    items = [f"{s[0]}={os.fspath(s[1])}" if isinstance(s, tuple) else os.fspath(s) for s in sequences]
+    args = parser.parse_args(["batch", *items, "--out", os.fspath(out)])
+    _set_options(args, options, "run_batch", {"sequences", "out"})
+    return run(batch_cli.batch_config_from_args(args), progress=args.progress)
 
 
 # ------------------------------------------------------------------------------ files

@@ -143,6 +143,14 @@ def test_run_sequence_options(tmp_path, tiny_ckpt):
     assert not (tmp_path / "run").exists()
 
 
+def test_run_batch_options_and_names(tmp_path, tiny_ckpt):
+    with pytest.raises(ValueError, match="unknown option"):
+        api.run_batch([SAMPLE], tmp_path / "out", worker=2)
+    with pytest.raises(ValueError, match="duplicate sequence names: 'sample_sequence'"):
+        api.run_batch([SAMPLE, ("sample_sequence", SAMPLE)], tmp_path / "out", ckpt=tiny_ckpt, gt_masks=True)
+    assert not (tmp_path / "out").exists()
+
+
 def test_run_sequence_two_frames(tmp_path, tiny_ckpt):
     import shutil
 

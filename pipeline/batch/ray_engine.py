@@ -235,7 +235,9 @@ def _execute(ray, cfg, jobs, preps, report, workers, gpus, progress_mode, estima
                                "estimator_factory": estimator_factory})
     progress = Progress(sum(pending.values()), progress_mode, desc="frames (all sequences)")
     try:
-        _consume(ds, runs, pending, progress, finish, on_rows, model_info_box)
+        t_dispatch = time.perf_counter()
+        _consume(ds, runs, pending, progress, finish, on_rows, model_info_box,
+                 lambda: report.extra.setdefault("first_result_seconds", round(time.perf_counter() - t_dispatch, 2)))
     except Exception as exc:  # noqa: BLE001 - e.g. the cluster went away: record, keep what finished
         LOG.error("the Ray job stopped: %s", exc)
         for name, left in pending.items():
@@ -249,12 +251,14 @@ def _execute(ray, cfg, jobs, preps, report, workers, gpus, progress_mode, estima
     return report
 
 
-def _consume(ds, runs, pending, progress, finish, on_rows, model_info_box) -> None:
-    """Apply the workers' per-frame records as they stream in; finish each sequence when it is complete."""
+def _consume(ds, runs, pending, progress, finish, on_rows, model_info_box, on_first: Callable[[], object]) -> None:
+    """Apply the workers' per-frame records as they stream in; finish each sequence when it is complete.
+    ``on_first()`` is called when the first results arrive (workers started, models loaded)."""
     back = 0
     seen: set[tuple[str, int]] = set()
     last_log = time.perf_counter()
     for batch in ds.iter_batches(batch_size=None, batch_format="numpy"):
+        on_first()
         touched = set()
         for i in range(len(batch["index"])):
             name, index = str(batch["sequence"][i]), int(batch["index"][i])

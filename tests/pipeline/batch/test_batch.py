@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import os
 import shutil
 import signal
@@ -32,9 +33,18 @@ def one_torch_thread():
 
 
 def lapose(*argv: str) -> tuple[int, str, str]:
+    """``lapose ARGV`` in this process: (exit code, stdout, stderr).  The log handler the command adds
+    (bound to the redirected stderr) is removed again, so later tests' capsys still sees the logs."""
+    logger = logging.getLogger("lapose")
+    handlers = list(logger.handlers)
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(list(argv))
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = main(list(argv))
+    finally:
+        for h in logger.handlers[:]:
+            if h not in handlers:
+                logger.removeHandler(h)
     return rc, out.getvalue(), err.getvalue()
 
 
