@@ -15,7 +15,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from pipeline.run.manifest import MANIFEST_NAME, atomic_write_json
+from pipeline.run.manifest import MANIFEST_NAME, RunManifest, RunStateError, atomic_write_json, config_hash
 from pipeline.run.runner import PreparedRun, RunConfig, RunSummary, prepare_run
 
 BATCH_MANIFEST = "batch.json"
@@ -138,10 +138,24 @@ def validate_jobs(jobs: list[SequenceJob]) -> list[PreparedRun]:
     if errors:
         raise ValueError(f"{len(errors)} of {len(jobs)} sequence(s) cannot run, nothing was started:\n  "
                          + "\n  ".join(errors))
-    for job in jobs:  # a folder in OUT/<name> that is not a run of ours would be refused mid-job
+    for job, prep in zip(jobs, preps):  # what prepare_output would refuse mid-job, refused now
         seq_out = Path(job.config.out)
-        if seq_out.is_dir() and any(seq_out.iterdir()) and not (seq_out / MANIFEST_NAME).exists():
-            raise ValueError(f"{seq_out} is not empty and holds no lapose run; move it away or choose another --out")
+        if not seq_out.is_dir() or not any(seq_out.iterdir()):
+            continue
+        if not (seq_out / MANIFEST_NAME).exists():
+            errors.append(f"{job.name}: {seq_out} is not empty and holds no lapose run; move it away")
+        elif job.config.resume:
+            try:
+                key = RunManifest.load(seq_out).data.get("inference_key")
+            except RunStateError as exc:
+                errors.append(f"{job.name}: {exc}")
+                continue
+            if key != config_hash(prep.inference):
+                errors.append(f"{job.name}: {seq_out} holds a run made with other inputs or model settings; "
+                              f"pass --overwrite to redo it, or choose another --out")
+    if errors:
+        raise ValueError("cannot continue the batch in its output folder, nothing was started:\n  "
+                         + "\n  ".join(errors))
     return preps
 
 

@@ -126,8 +126,9 @@ def _free_port() -> int:
     ("foreign_out", "holds no lapose batch"),
     ("local_workers", "options of --engine ray"),
     ("empty_list", "names no sequences"),
+    ("other_settings", "holds a run made with other inputs or model settings"),
 ])
-def test_bad_input_stops_before_any_work(sequences, batch_checkpoint, tmp_path, case, message):
+def test_bad_input_stops_before_any_work(local_run, sequences, batch_checkpoint, tmp_path, case, message):
     out = tmp_path / "out"
     seqs = [str(sequences["a"]), str(sequences["b"])]
     extra: list[str] = []
@@ -142,6 +143,10 @@ def test_bad_input_stops_before_any_work(sequences, batch_checkpoint, tmp_path, 
         (out / "notes.txt").write_text("mine")
     elif case == "local_workers":
         extra = ["--workers", "2"]
+    elif case == "other_settings":  # OUT/a holds a run of other frames
+        out.mkdir()
+        shutil.copytree(local_run["out"] / "a", out / "a")
+        seqs = [f"a={sequences['b']}"]
     elif case == "empty_list":
         (tmp_path / "list.txt").write_text("# nothing yet\n\n")
         seqs, extra = [], ["--list", str(tmp_path / "list.txt")]
