@@ -51,6 +51,21 @@ class _FrameRecords:
         self.rows.append({"index": int(index), "status": "failed", "objects": 0, "seconds": 0.0, "error": str(error)})
 
 
+class LazyEstimator:
+    """The driver's estimator for the post stage (detections relabelled by the tracking vote are posed
+    again there): loaded on first use only, so a job whose tracks keep their categories never loads it."""
+
+    def __init__(self, prep: PreparedRun) -> None:
+        self.prep, self._estimator = prep, None
+
+    def predict(self, frames):
+        if self._estimator is None:
+            cfg = self.prep.config
+            self._estimator = load_estimator(self.prep.checkpoint, self.prep.scale_checkpoint, cfg.device,
+                                             cfg.batch_size)
+        return self._estimator.predict(frames)
+
+
 class FramePoser:
     """The Ray Data worker: models loaded once in ``__init__``, one chunk of frames per group of rows.
 
@@ -202,12 +217,13 @@ def _execute(ray, cfg, jobs, preps, report, workers, gpus, progress_mode, estima
             runs[job.name] = run
     pending = {name: run.remaining for name, run in runs.items()}
     model_info_box: list[ModelInfo] = []  # the workers report the loaded model's id and version
+    driver_estimator = LazyEstimator(preps[0])
 
     def finish(name: str) -> None:
         run = runs[name]
         try:
             info = model_info_box[0] if model_info_box else ModelInfo(Path(run.prep.checkpoint).stem, "")
-            r = report.record(name, finish_run(run, info))
+            r = report.record(name, finish_run(run, info, driver_estimator))
             LOG.info("%s: %s, %d/%d frames, %d objects, %d tracks", name, r.status, r.done, r.frames, r.objects,
                      r.tracks)
         except Exception as exc:  # noqa: BLE001 - the post stage of one sequence

@@ -445,7 +445,7 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
         reader.close()
         progress.close()
     summary.inference_seconds = time.perf_counter() - t_infer
-    return finish_run(run, model_info_of(estimator, prep))
+    return finish_run(run, model_info_of(estimator, prep), estimator)
 
 
 def model_info_of(estimator: Estimator, prep: PreparedRun) -> ModelInfo:
@@ -481,9 +481,10 @@ def open_run(prep: PreparedRun, t_start: float | None = None) -> OpenRun:
     return run
 
 
-def finish_run(run: OpenRun, model_info: ModelInfo) -> RunSummary:
+def finish_run(run: OpenRun, model_info: ModelInfo, estimator: Estimator) -> RunSummary:
     """The post stage from the frame caches: tracking, scale, smoothing, poses.jsonl, exports,
-    overlays, summary.json; marks the manifest complete.  Returns the run's summary."""
+    overlays, summary.json; marks the manifest complete.  Returns the run's summary.
+    ``estimator`` poses again the detections whose category the tracking vote changed."""
     prep, manifest, out, summary, stage = run.prep, run.manifest, run.out, run.summary, run.stage
     cfg = prep.config
     t_post = time.perf_counter()
