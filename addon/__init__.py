@@ -12,14 +12,14 @@ from __future__ import annotations
 import os
 
 import bpy
-from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
-                       PointerProperty, StringProperty)
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+                       IntProperty, PointerProperty, StringProperty)
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from . import ar_export
 from . import blender_io as bio
 from . import export as exporter
-from . import preview, review
+from . import missed_object, preview, review
 
 PROXY_SHAPES = [("BOX", "Box", "A box of the predicted size in the category colour"),
                 ("MESH", "Category mesh", "A category proxy mesh stretched to the predicted size")]
@@ -61,9 +61,14 @@ class LAPOSE_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = __package__
 
     preview_samples: IntProperty(name="Preview samples", default=16, min=1, max=4096)
+    lapose_command: StringProperty(
+        name="lapose command", subtype="FILE_PATH", default="lapose",
+        description="The installed `lapose` command (e.g. /path/to/venv/bin/lapose); the add-on runs it for "
+                    "model features such as adding a missed object")
 
     def draw(self, context):
         self.layout.prop(self, "preview_samples")
+        self.layout.prop(self, "lapose_command")
 
 
 # --------------------------------------------------------------------------------------
@@ -228,6 +233,74 @@ class LAPOSE_OT_render_preview(_NeedsImportedPoses, bpy.types.Operator):
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         self.report({"INFO"}, f"LaPose: preview written ({len(paths)} file(s))")
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_place_box(_NeedsImportedPoses, bpy.types.Operator):
+    """Place a rectangle in front of the LaPose camera; move and scale it over a missed object in camera view"""
+
+    bl_idname = "lapose.place_box"
+    bl_label = "Place box"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = missed_object.place_box(context.scene)
+        vl = context.view_layer
+        for o in vl.objects:
+            o.select_set(False)
+        obj.select_set(True)
+        vl.objects.active = obj
+        self.report({"INFO"}, "LaPose: move/scale 'LaPose box' over the missed object (camera view), then Add")
+        return {"FINISHED"}
+
+
+class LAPOSE_OT_add_missed_object(_NeedsImportedPoses, bpy.types.Operator):
+    """Estimate and track an object the detector missed, from a box on the current frame (runs `lapose add-object`)"""
+
+    bl_idname = "lapose.add_missed_object"
+    bl_label = "Add missed object"
+    bl_options = {"REGISTER", "UNDO"}
+
+    category: EnumProperty(name="Category", items=[(c, c, "") for c in bio.instance_categories()], default="mug")
+    box: FloatVectorProperty(name="Box (px)", size=4, default=(0.0, 0.0, 0.0, 0.0),
+                             description="x1, y1, x2, y2 in image pixels; all 0: use the placed 'LaPose box'")
+    out_dir: StringProperty(name="Output", subtype="DIR_PATH", default="",
+                            description="Folder for the run (empty: added_objects/ beside the imported poses file)")
+    proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="BOX")
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        scene = context.scene
+        try:
+            if any(self.box):
+                box = tuple(float(v) for v in self.box)
+            else:
+                placed = missed_object.placed_box(scene)
+                if placed is None:
+                    raise ValueError("place a box first (Place box) or type its pixels")
+                box = missed_object.box_pixels(scene, placed)
+            poses = bio.source_path(scene)
+            if not poses or not os.path.isfile(poses):
+                raise ValueError(f"the imported poses file {poses!r} is gone; import it again")
+            frame = scene.frame_current
+            out = bpy.path.abspath(self.out_dir) if self.out_dir else missed_object.default_out(poses, frame,
+                                                                                                self.category)
+            prefs = context.preferences.addons.get(__package__)
+            command = prefs.preferences.lapose_command if prefs else "lapose"
+            added_poses = missed_object.run_add_object(command, poses, frame, box, self.category, out)
+            new_ids = bio.add_tracks(scene, added_poses, self.proxy_shape)
+        except (ValueError, RuntimeError, FileNotFoundError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        review.rebuild_items(scene, keep_flags=True)
+        placed = missed_object.placed_box(scene)
+        if placed is not None:
+            placed.hide_viewport = True
+        frames = sorted(bio.frames_data(bio.proxies(scene)[new_ids[0]])) if new_ids else []
+        self.report({"INFO"}, f"LaPose: added {self.category} as track(s) {new_ids} on {len(frames)} frame(s) "
+                              f"(from {out})")
         return {"FINISHED"}
 
 
@@ -434,6 +507,11 @@ class LAPOSE_PT_review(bpy.types.Panel):
         row.prop(s, "copy_before")
         row.prop(s, "copy_after")
         layout.operator(LAPOSE_OT_copy_pose.bl_idname, icon="DUPLICATE")
+        box = layout.box()
+        box.label(text="Missed object (box on this frame)")
+        row = box.row(align=True)
+        row.operator(LAPOSE_OT_place_box.bl_idname, icon="SELECT_SET")
+        row.operator(LAPOSE_OT_add_missed_object.bl_idname, icon="ADD")
         layout.separator()
         layout.operator(LAPOSE_OT_render_preview.bl_idname, icon="RENDER_ANIMATION")
         layout.operator(LAPOSE_OT_export_poses.bl_idname, icon="EXPORT")
@@ -454,7 +532,8 @@ CLASSES = (
     LAPOSE_PG_review_item, LAPOSE_PG_scene, LAPOSE_AddonPreferences,
     IMPORT_SCENE_OT_lapose_poses, LAPOSE_OT_export_poses, LAPOSE_OT_export_ar, LAPOSE_OT_export_training,
     LAPOSE_OT_render_preview, LAPOSE_OT_next_uncertain, LAPOSE_OT_set_flag, LAPOSE_OT_nudge,
-    LAPOSE_OT_key_pose, LAPOSE_OT_set_track_size, LAPOSE_OT_copy_pose, LAPOSE_UL_review, LAPOSE_PT_review,
+    LAPOSE_OT_key_pose, LAPOSE_OT_set_track_size, LAPOSE_OT_copy_pose, LAPOSE_OT_place_box,
+    LAPOSE_OT_add_missed_object, LAPOSE_UL_review, LAPOSE_PT_review,
 )
 
 #: (operator, key, modifiers, properties): Alt+arrows nudge, Ctrl+Alt+arrows rotate, Shift = coarse.

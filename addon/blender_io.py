@@ -426,58 +426,14 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     root["lapose_footage"] = json.dumps(spec) if spec else ""
 
     # Group instances by track.
-    tracks: dict[int, list] = {}
-    for f in frames:
-        for inst in f.instances:
-            tracks.setdefault(inst.track_id, []).append((f.frame, inst))
+    tracks = _tracks_of(frames, filepath)
     existing = proxies(scene)
     created = updated = 0
+    all_frames = np.arange(frames[0].frame, frames[-1].frame + 1)
     for track_id, items in sorted(tracks.items()):
-        category = items[0][1].category
-        if any(inst.category != category for _, inst in items):
-            raise ValueError(f"{filepath}: track {track_id} changes category between frames")
-        mesh, extent = proxy_mesh(category, proxy_shape)
         obj = existing.pop(track_id, None)
-        if obj is not None and obj.data is not mesh:
-            obj.data = mesh
-        if obj is None:
-            obj = bpy.data.objects.new(f"{category} {track_id}", mesh)
-            obj[TAG] = "proxy"
-            obj[TRACK_KEY] = track_id
-            created += 1
-        else:
-            updated += 1
-            clear_keys(obj)
-        obj["lapose_category"] = category
-        coll = category_collection(root, category)
-        for c in list(obj.users_collection):
-            if c is not coll:
-                c.objects.unlink(obj)
-        if obj.name not in coll.objects:
-            coll.objects.link(obj)
-        obj.rotation_mode = "QUATERNION"
-        obj.show_wire = True
-        frame_ids = np.array([f for f, _ in items])
-        locs, quats, scales = [], [], []
-        prev = None
-        for _, inst in items:
-            loc, quat, scale = pose_to_world(T_world_cv, inst.R, inst.t, inst.size, extent)
-            if prev is not None and prev.dot(quat) < 0:   # keep quaternions on one hemisphere
-                quat.negate()
-            prev = quat
-            locs.append(loc)
-            quats.append(list(quat))
-            scales.append(scale)
-        set_keys(obj, "location", frame_ids, locs, "CONSTANT")
-        set_keys(obj, "rotation_quaternion", frame_ids, quats, "CONSTANT")
-        set_keys(obj, "scale", frame_ids, scales, "CONSTANT")
-        # Visible only on frames where the track has an instance.
-        all_frames = np.arange(frames[0].frame, frames[-1].frame + 1)
-        present = np.isin(all_frames, frame_ids)
-        hidden = (~present).astype(np.float64)[:, None]
-        set_keys(obj, "hide_render", all_frames, hidden, "CONSTANT")
-        set_keys(obj, "hide_viewport", all_frames, hidden, "CONSTANT")
-        store_frames_data(obj, {f: {"orig": inst.to_json(), "d": inst.d} for f, inst in items})
+        created, updated = created + (obj is None), updated + (obj is not None)
+        _build_proxy(root, obj, track_id, items, proxy_shape, T_world_cv, all_frames)
     removed = 0
     for obj in existing.values():
         bpy.data.objects.remove(obj)
@@ -491,6 +447,96 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     scene.frame_set(frames[0].frame)
     return {"frames": len(frames), "tracks": len(tracks), "created": created, "updated": updated,
             "removed": removed}
+
+
+def _tracks_of(frames: list, filepath: str) -> dict[int, list]:
+    """{track_id: [(frame, instance), ...]} of a poses file's frames; one category per track."""
+    tracks: dict[int, list] = {}
+    for f in frames:
+        for inst in f.instances:
+            tracks.setdefault(inst.track_id, []).append((f.frame, inst))
+    for track_id, items in tracks.items():
+        if any(inst.category != items[0][1].category for _, inst in items):
+            raise ValueError(f"{filepath}: track {track_id} changes category between frames")
+    return tracks
+
+
+def _build_proxy(root: bpy.types.Collection, obj: bpy.types.Object | None, track_id: int, items: list,
+                 proxy_shape: str, T_world_cv: np.ndarray, all_frames: np.ndarray) -> bpy.types.Object:
+    """Create (``obj`` None) or re-key the proxy of one track from its ``(frame, instance)`` items."""
+    category = items[0][1].category
+    mesh, extent = proxy_mesh(category, proxy_shape)
+    if obj is not None and obj.data is not mesh:
+        obj.data = mesh
+    if obj is None:
+        obj = bpy.data.objects.new(f"{category} {track_id}", mesh)
+        obj[TAG] = "proxy"
+        obj[TRACK_KEY] = track_id
+    else:
+        clear_keys(obj)
+    obj["lapose_category"] = category
+    coll = category_collection(root, category)
+    for c in list(obj.users_collection):
+        if c is not coll:
+            c.objects.unlink(obj)
+    if obj.name not in coll.objects:
+        coll.objects.link(obj)
+    obj.rotation_mode = "QUATERNION"
+    obj.show_wire = True
+    frame_ids = np.array([f for f, _ in items])
+    locs, quats, scales = [], [], []
+    prev = None
+    for _, inst in items:
+        loc, quat, scale = pose_to_world(T_world_cv, inst.R, inst.t, inst.size, extent)
+        if prev is not None and prev.dot(quat) < 0:   # keep quaternions on one hemisphere
+            quat.negate()
+        prev = quat
+        locs.append(loc)
+        quats.append(list(quat))
+        scales.append(scale)
+    set_keys(obj, "location", frame_ids, locs, "CONSTANT")
+    set_keys(obj, "rotation_quaternion", frame_ids, quats, "CONSTANT")
+    set_keys(obj, "scale", frame_ids, scales, "CONSTANT")
+    # Visible only on frames where the track has an instance.
+    present = np.isin(all_frames, frame_ids)
+    hidden = (~present).astype(np.float64)[:, None]
+    set_keys(obj, "hide_render", all_frames, hidden, "CONSTANT")
+    set_keys(obj, "hide_viewport", all_frames, hidden, "CONSTANT")
+    store_frames_data(obj, {f: {"orig": inst.to_json(), "d": inst.d} for f, inst in items})
+    return obj
+
+
+def add_tracks(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX") -> list[int]:
+    """Add every track of another poses file (e.g. ``lapose add-object`` output for the same footage) to the
+    imported scene as new proxies with new track ids (after the highest one); nothing else changes.
+
+    Returns the new track ids.  ``ValueError`` when the file's frames, size or K do not match the import.
+    """
+    from dataclasses import replace
+
+    filepath = os.path.abspath(bpy.path.abspath(filepath))
+    root, cam_obj = find_root(scene), lapose_camera(scene)
+    if root is None or cam_obj is None:
+        raise ValueError("this scene has no imported LaPose poses (File > Import > LaPose poses)")
+    frames = poses_format.read_poses(filepath)
+    records = {r["frame"]: r for r in frame_records(scene)}
+    for f in frames:
+        rec = records.get(f.frame)
+        if rec is None:
+            raise ValueError(f"{filepath}: frame {f.frame} is not a frame of the imported poses")
+        if (f.width, f.height) != (rec["width"], rec["height"]) or np.abs(f.K - np.asarray(rec["K"])).max() > 1e-6:
+            raise ValueError(f"{filepath}: frame {f.frame} has another image size or K than the imported poses")
+    tracks = _tracks_of(frames, filepath)
+    next_id = max(proxies(scene), default=0) + 1
+    all_frames = np.arange(min(records), max(records) + 1)
+    T_world_cv = camera_T_world_cv(cam_obj)
+    added = []
+    for old_id, items in sorted(tracks.items()):
+        new_id = next_id + len(added)
+        items = [(f, replace(inst, track_id=new_id)) for f, inst in items]
+        _build_proxy(root, None, new_id, items, proxy_shape, T_world_cv, all_frames)
+        added.append(new_id)
+    return added
 
 
 def frame_records(scene: bpy.types.Scene) -> list[dict]:

@@ -34,9 +34,11 @@ def uncertainty_of(inst_json: dict) -> float:
     return float(np.mean([float(v) for v in unc.values()]))
 
 
-def rebuild_items(scene: bpy.types.Scene) -> None:
-    """Fill ``scene.lapose.items`` from the proxies' records (one item per instance and frame)."""
+def rebuild_items(scene: bpy.types.Scene, keep_flags: bool = False) -> None:
+    """Fill ``scene.lapose.items`` from the proxies' records (one item per instance and frame);
+    ``keep_flags`` keeps the verified/corrected marks of the items already there (a track was added)."""
     settings = scene.lapose
+    kept = {(i.track_id, i.frame): (i.verified, i.corrected) for i in settings.items} if keep_flags else {}
     settings.items.clear()
     rows = []
     for track_id, obj in bio.proxies(scene).items():
@@ -46,8 +48,8 @@ def rebuild_items(scene: bpy.types.Scene) -> None:
         item = settings.items.add()
         item.frame, item.track_id, item.category = frame, track_id, category
         item.uncertainty = uncertainty_of(orig)
-        item.verified = bool(orig.get("verified", False))
-        item.corrected = bool(orig.get("corrected", False))
+        item.verified, item.corrected = kept.get((track_id, frame), (bool(orig.get("verified", False)),
+                                                                    bool(orig.get("corrected", False))))
     follow, settings.follow_selection = settings.follow_selection, False   # no jump while rebuilding
     settings.active_index = 0 if len(settings.items) else -1
     settings.follow_selection = follow

@@ -64,6 +64,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     e.set_defaults(func=eval_detector_command)
 
+    a = subparsers.add_parser(
+        "add-object", help="estimate and track an object the detector missed, from a box on one frame",
+        description="Follow a hand-placed box (x1,y1,x2,y2 pixels on --frame) through the frames of an earlier "
+                    "run, cut the object's mask from it in every frame it stays visible in, and pose it: OUT "
+                    "receives a normal run (poses.jsonl with one track, overlays, exports) and added_object.json. "
+                    "The Blender add-on's 'Add missed object' calls this.")
+    a.add_argument("poses", help="poses.jsonl of the earlier run (gives the frames and the camera)")
+    a.add_argument("--frame", type=int, required=True, help="frame index (the 'frame' field of poses.jsonl)")
+    a.add_argument("--box", required=True, metavar="X1,Y1,X2,Y2", help="the object's box in pixels on that frame")
+    a.add_argument("--category", required=True, help="the object's category (bottle, bowl, camera, can, laptop, mug)")
+    a.add_argument("--out", required=True, help="output folder for the added object's run")
+    a.add_argument("--input", help="the frames (default: the folder or video of the poses file's image paths)")
+    a.add_argument("--ckpt", help="LaPose checkpoint (default: the bundled one)")
+    a.add_argument("--scale-ckpt", help="separate scale-net checkpoint")
+    a.add_argument("--no-overlays", action="store_true", help="skip overlay images")
+    a.add_argument("--overwrite", action="store_true", help="replace an earlier add-object run in --out")
+    a.add_argument("--device", default="cpu")
+    a.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    a.set_defaults(func=add_object_command)
+
 
 def add_run_options(p: argparse.ArgumentParser, batch: bool = False) -> None:
     """The options of ``lapose run`` after INPUT and --out (shared with ``lapose batch``, which
@@ -233,3 +253,31 @@ def eval_detector_command(args: argparse.Namespace) -> int:
     print(format_report(report))
     print(f"  wrote {os.path.join(args.out, 'detector_metrics.json')}")
     return 0
+
+
+def parse_box(text: str) -> tuple[float, float, float, float]:
+    """``X1,Y1,X2,Y2`` (pixels) → floats; ``ValueError`` naming the expected form."""
+    parts = text.replace(" ", "").split(",")
+    try:
+        values = tuple(float(v) for v in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise ValueError(f"--box must be X1,Y1,X2,Y2 in pixels (four numbers), got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def add_object_command(args: argparse.Namespace) -> int:
+    from pipeline.run.add_object import AddObjectConfig, add_object
+
+    _setup_logging()
+    _set_threads(args.threads)
+    cfg = AddObjectConfig(poses=args.poses, frame=args.frame, box=parse_box(args.box), category=args.category,
+                          out=args.out, input=args.input, checkpoint=args.ckpt, scale_checkpoint=args.scale_ckpt,
+                          device=args.device, overwrite=args.overwrite, overlays=not args.no_overlays)
+    summary, record = add_object(cfg)
+    frames = record["followed_frames"]
+    print(f"lapose add-object: {cfg.category} followed from frame {cfg.frame} over {len(frames)} frame(s) "
+          f"({frames[0]}..{frames[-1]}); {summary.objects} poses in {summary.tracks} track(s)")
+    print(summary.text())
+    return 1 if summary.failed else 0
