@@ -75,6 +75,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="user meshes: render their own materials/textures/colours where the file has them "
                           "(own, default) or drawn looks like the procedural shapes (random)")
     gen.add_argument("--backgrounds", default=None, help="folder of images used as table textures")
+    gen.add_argument("--focal-jitter", type=float, default=0.0, metavar="J",
+                     help="intrinsics variety: each image's focal length is --intrinsics' × a factor in "
+                          "[1/(1+J), 1+J] (written to <prefix>_camera.json); default 0 = one K")
+    gen.add_argument("--principal-jitter", type=float, default=0.0, metavar="P",
+                     help="intrinsics variety: move each image's principal point by up to P × width/height")
     gen.add_argument("--limit", type=int, default=None, help="render at most this many new images, then stop")
     _add_render_options(gen, "fast")
     gen.set_defaults(func=run_generate)
@@ -165,7 +170,8 @@ def run_generate(args) -> int:
     cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=lo,
                         max_objects=hi, max_distractors=args.distractors, backgrounds=_list_images(args.backgrounds),
-                        appearance=args.appearance)
+                        appearance=args.appearance, focal_jitter=args.focal_jitter,
+                        principal_jitter=args.principal_jitter)
     config = GenerateConfig(out=args.out, images=args.images, seed=args.seed, split=args.split, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,
                             meshes=args.meshes, mesh_materials=args.mesh_materials == "own", limit=args.limit,

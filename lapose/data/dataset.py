@@ -151,8 +151,16 @@ class NocsSource:
         self.mug_meta = nd.read_mug_meta(obj_models / "mug_meta.pkl") if obj_models else {}
         self.model_points = self._read_model_points(obj_models)
         self.handle_table = self._read_handle_table()
+        # Per-image intrinsics (``<prefix>_camera.json``, the generator's intrinsics variety) override the root's.
+        self.image_intrinsics: list[Intrinsics] = []
         self.labels: list[dict | None] = []
         for prefix in self.prefixes:
+            intrinsics = nd.read_image_camera(prefix, self.intrinsics)
+            if (intrinsics.width, intrinsics.height) != (self.intrinsics.width, self.intrinsics.height):
+                raise nd.NocsFormatError(f"{prefix}{nd.IMAGE_CAMERA_SUFFIX}: image size {intrinsics.width}x"
+                                         f"{intrinsics.height} differs from the dataset's "
+                                         f"{self.intrinsics.width}x{self.intrinsics.height}")
+            self.image_intrinsics.append(intrinsics)
             path = prefix + "_label.pkl"
             try:
                 self.labels.append(nd.read_label(path))
@@ -265,7 +273,8 @@ def load_frame(source: NocsSource, image: int) -> Frame:
         raise nd.NocsFormatError(f"{prefix}: image is {rgb.shape[1]}x{rgb.shape[0]} but the source's intrinsics "
                                  f"are for {source.intrinsics.width}x{source.intrinsics.height}")
     s = source.frame_scale()
-    return Frame(prefix, rgb, nocs, mask, scaled_intrinsics(source.intrinsics, s), source.labels[image], s)
+    return Frame(prefix, rgb, nocs, mask, scaled_intrinsics(source.image_intrinsics[image], s),
+                 source.labels[image], s)
 
 
 def frame_crop(image: np.ndarray, scale: float, center: tuple[float, float], size: float, out_size: int) -> np.ndarray:

@@ -3,6 +3,8 @@
 Documented in ``docs/data_generator.md``.  A dataset root holds::
 
     camera.json                     {"K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "width": W, "height": H}
+    <prefix>_camera.json            (optional, our generator's intrinsics variety) this image's own K, same
+                                    form and size as camera.json; readers prefer it (:func:`read_image_camera`)
     train_list.txt / test_list.txt  one image prefix per line, relative to the root (``train/00000/0003``)
     obj_models/mug_meta.pkl         (optional) model → [T0 (3,), s0], the SPD mug re-centring
     <prefix>_color.png              RGB, 8 bit (stored BGR on disk, as cv2 writes it); readers also accept
@@ -51,6 +53,8 @@ TRAIN_LABEL_FIELDS: tuple[str, ...] = ("class_ids", "bboxes", "scales", "rotatio
                                        "instance_ids", "model_list")
 TEST_LABEL_FIELDS: tuple[str, ...] = ("size", "poses", "handle_visibility")
 CAMERA_FILE = "camera.json"
+#: Optional per-image intrinsics (``<prefix>_camera.json``), which override the root's ``camera.json``.
+IMAGE_CAMERA_SUFFIX = "_camera.json"
 
 
 class NocsFormatError(ValueError):
@@ -88,6 +92,18 @@ def write_camera(path: str | os.PathLike, intrinsics: Intrinsics) -> None:
     if os.path.isdir(path):
         path = os.path.join(path, CAMERA_FILE)
     atomic_write_text(path, json.dumps(intrinsics.to_dict(), indent=2) + "\n")
+
+
+def write_image_camera(prefix: str | os.PathLike, intrinsics: Intrinsics) -> None:
+    """Write ``<prefix>_camera.json``: the intrinsics of this image alone (same form as ``camera.json``)."""
+    write_camera(os.fspath(prefix) + IMAGE_CAMERA_SUFFIX, intrinsics)
+
+
+def read_image_camera(prefix: str | os.PathLike, default: Intrinsics | None = None) -> Intrinsics | None:
+    """The intrinsics of the image ``prefix``: its ``<prefix>_camera.json`` if there is one, else ``default``
+    (the root's ``camera.json``, read by the caller once per dataset)."""
+    path = os.fspath(prefix) + IMAGE_CAMERA_SUFFIX
+    return read_camera(path) if os.path.exists(path) else default
 
 
 def read_camera(path: str | os.PathLike) -> Intrinsics:

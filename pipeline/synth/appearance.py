@@ -196,8 +196,12 @@ def varied_object_materials(rng: np.random.Generator, shape, photos: dict[str, s
     """Material looks per part role for ``shape`` (a :class:`~pipeline.synth.shapes.Shape`), varied preset."""
     name = shape.category
     dark = lambda: hsv(rng.uniform(), rng.uniform(0, 0.3), rng.uniform(0.01, 0.08))  # noqa: E731
-    plastic = lambda colour: _look(colour, rng.uniform(0.25, 0.7), bump=float(rng.choice([0.0, rng.uniform(0.05, 0.3)])),  # noqa: E731
-                                   bump_scale=float(rng.uniform(150, 600)))
+
+    def plastic(colour):  # half of them with a fine relief
+        roughness = rng.uniform(0.25, 0.7)
+        bump = float(rng.choice([0.0, rng.uniform(0.05, 0.3)]))
+        return _look(colour, roughness, bump=bump, bump_scale=float(rng.uniform(150, 600)))
+
     mats = {"body": plastic(_random_colour(rng)),
             "detail": _look(dark(), rng.uniform(0.3, 0.7), metallic=float(rng.uniform() < 0.3))}
     lo, hi = _part_heights(shape)

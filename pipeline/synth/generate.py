@@ -43,6 +43,8 @@ GENERATOR_VERSION = "1.0.0"
 #: Version of the user-mesh handling (2: mugs split into body + handle, ±20 % size, own materials);
 #: in the run settings of runs with ``--meshes`` only, so other folders resume as before.
 USER_MESH_VERSION = 2
+#: Scene settings added after 1.0.0, left out of the run settings at these values (the earlier behaviour).
+LATER_SCENE_DEFAULTS = {"appearance": "plain", "focal_jitter": 0.0, "principal_jitter": 0.0}
 PROGRESS_DIR = ".progress"
 STAGING_DIR = ".staging"
 log = logging.getLogger("lapose.synth")
@@ -100,7 +102,10 @@ class GenerateConfig:
         """Everything that changes the images (not the count, workers, threads or limit)."""
         scene = dataclasses.asdict(self.scene)
         scene["intrinsics"] = self.scene.intrinsics.to_dict()
-        scene.pop("appearance")
+        for name, default in LATER_SCENE_DEFAULTS.items():  # recorded only when used: earlier folders resume
+            if scene[name] == default:
+                scene.pop(name)
+        scene.pop("appearance", None)
         scene.update(appearance_settings(self.scene.appearance))
         render = dataclasses.asdict(self.render)
         render.pop("threads")
@@ -207,8 +212,11 @@ def _worker_render(config: GenerateConfig, indices: list[int]) -> list[dict]:
         start = time.perf_counter()
         spec = draw_scene(config, library, index)
         renderer.build(spec)
-        record = renderer.render_to_prefix(os.path.join(config.out, image_prefix(config.split, index)),
-                                           cycles_seed=index)
+        prefix = os.path.join(config.out, image_prefix(config.split, index))
+        if spec.intrinsics != config.scene.intrinsics:  # intrinsics variety: this image's own K
+            os.makedirs(os.path.dirname(prefix), exist_ok=True)
+            nd.write_image_camera(prefix, spec.intrinsics)
+        record = renderer.render_to_prefix(prefix, cycles_seed=index)
         record["prefix"] = image_prefix(config.split, index)
         record["index"] = index
         record["seconds"]["total"] = round(time.perf_counter() - start, 4)

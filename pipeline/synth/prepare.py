@@ -159,6 +159,7 @@ def prepare_dataset(data: str, split: str | None = None, overwrite: bool = False
     """Write ``_label.pkl`` for every image of ``data`` that lacks one (all of them with ``overwrite``)."""
     if not os.path.isdir(data):
         raise FileNotFoundError(f"--data folder {data!r} does not exist")
+    explicit = intrinsics is not None  # --intrinsics applies to every image; else per-image files win
     intrinsics = intrinsics or find_camera(data)
     prefixes = find_prefixes(data, split)
     if not prefixes:
@@ -179,7 +180,8 @@ def prepare_dataset(data: str, split: str | None = None, overwrite: bool = False
             continue
         previous = nd.read_label(path) if os.path.exists(path) else None
         try:
-            label = label_from_files(prefix, intrinsics, mug_meta, model_points, previous)
+            camera = intrinsics if explicit else nd.read_image_camera(prefix, intrinsics)
+            label = label_from_files(prefix, camera, mug_meta, model_points, previous)
         except (FileNotFoundError, nd.NocsFormatError, ValueError) as exc:
             failed += 1
             errors.append(f"{prefix}: {exc}")

@@ -49,8 +49,17 @@ class SceneConfig:
     backgrounds: tuple[str, ...] = ()
     #: Appearance preset (``pipeline.synth.appearance``): "plain" (the original look) or "varied".
     appearance: str = "plain"
+    #: Intrinsics variety: each image's focal lengths are ``intrinsics``' × one factor drawn
+    #: log-uniformly in [1/(1+j), 1+j] (same factor for fx and fy: the pixel aspect stays), and the
+    #: principal point moves by up to ``principal_jitter`` × width/height.  0 = the one K for all.
+    focal_jitter: float = 0.0
+    principal_jitter: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.focal_jitter <= 2.0:
+            raise ValueError(f"focal jitter must be in [0, 2], got {self.focal_jitter}")
+        if not 0.0 <= self.principal_jitter <= 0.25:
+            raise ValueError(f"principal point jitter must be in [0, 0.25], got {self.principal_jitter}")
         if self.appearance not in looks.APPEARANCES:
             raise ValueError(f"appearance must be one of {', '.join(looks.APPEARANCES)}, got {self.appearance!r}")
         if not 1 <= self.min_objects <= self.max_objects <= MAX_INSTANCES:
@@ -308,23 +317,25 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig, shape_provider: 
     # The varied looks come from a stream of their own: the same seed gives the same objects,
     # poses and camera in every appearance preset (and "plain" draws exactly what it always did).
     look_rng = rng.spawn(1)[0] if config.appearance != "plain" else None
+    intrinsics = image_intrinsics(rng.spawn(1)[0], config) if config.focal_jitter or config.principal_jitter \
+        else config.intrinsics
     objects = sample_objects(rng, config, shape_provider, n_objects, categories)
     target = look_target(objects, rng)
     for _ in range(max_tries):
         elevation = rng.uniform(*config.elevation_deg)
         azimuth = rng.uniform(0, 360)
         roll = rng.uniform(-config.roll_deg, config.roll_deg)
-        distance = frame_distance(objects, target, elevation, azimuth, roll, config.intrinsics, config.border_px)
+        distance = frame_distance(objects, target, elevation, azimuth, roll, intrinsics, config.border_px)
         if distance is None:
             continue
         farther = distance * rng.uniform(*config.distance_factor)
         T_world_cam = camera_pose(target, farther, elevation, azimuth, roll)
-        if boxes_in_view(objects, T_world_cam, config.intrinsics, config.border_px):
+        if boxes_in_view(objects, T_world_cam, intrinsics, config.border_px):
             distance = farther
         else:  # moving back can push a near object out at the bottom edge: keep the framing distance
             T_world_cam = camera_pose(target, distance, elevation, azimuth, roll)
         lights, world = _lights(rng)
-        spec = SceneSpec(config.intrinsics, objects, T_world_cam, lights, _table(rng, config.backgrounds), world,
+        spec = SceneSpec(intrinsics, objects, T_world_cam, lights, _table(rng, config.backgrounds), world,
                          extra={"camera": {"target": target.tolist(), "distance": float(distance),
                                            "elevation_deg": float(elevation), "azimuth_deg": float(azimuth),
                                            "roll_deg": float(roll)}})
@@ -332,6 +343,15 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig, shape_provider: 
             vary_appearance(spec, look_rng, config.backgrounds)
         return spec
     raise RuntimeError("could not find a camera that frames every object")
+
+
+def image_intrinsics(rng: np.random.Generator, config: SceneConfig) -> Intrinsics:
+    """One image's intrinsics under ``config``'s focal and principal-point jitter (same image size)."""
+    base, j, p = config.intrinsics, config.focal_jitter, config.principal_jitter
+    factor = float(np.exp(rng.uniform(-np.log1p(j), np.log1p(j))))
+    du, dv = rng.uniform(-p, p, 2) * (base.width, base.height)
+    return Intrinsics(base.fx * factor, base.fy * factor, base.cx + float(du), base.cy + float(dv),
+                      base.width, base.height)
 
 
 def vary_appearance(spec: SceneSpec, rng: np.random.Generator, backgrounds: Sequence[str] = ()) -> None:

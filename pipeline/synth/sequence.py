@@ -26,8 +26,8 @@ from lapose.formats import nocs_dataset as nd
 
 from .appearance import check_appearance
 from .generate import (PROGRESS_DIR, STAGING_DIR, GeneratorError, RunLock, ShapeLibrary, _append_record, _progress,
-                       _remove_empty, appearance_settings, check_blender, check_output_folder, read_records, remove_stale_temporaries,
-                       run_workers)
+                       _remove_empty, appearance_settings, check_blender, check_output_folder, read_records,
+                       remove_stale_temporaries, run_workers)
 from .render import RenderConfig
 from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_distance, sample_scene
 
@@ -218,6 +218,8 @@ def render_sequence(config: SequenceConfig) -> dict:
                 "categories": list(config.scene.categories),
                 "render": {k: v for k, v in dataclasses.asdict(config.render).items() if k != "threads"}}
     settings.update(appearance_settings(config.scene.appearance))  # none for "plain" (earlier records)
+    settings.update({k: getattr(config.scene, k) for k in ("focal_jitter", "principal_jitter")
+                     if getattr(config.scene, k)})
     if config.frame_format != "png":  # PNG sequences keep the settings record of earlier versions
         settings.update(frame_format=config.frame_format, jpeg_quality=config.jpeg_quality)
     settings_path = os.path.join(config.out, PROGRESS_DIR, f"{RECORD_NAME}.config.json")
@@ -231,7 +233,7 @@ def render_sequence(config: SequenceConfig) -> dict:
                              f"differ); resume with the same arguments or use a new folder")
     else:
         nd.atomic_write_text(settings_path, json.dumps(settings, indent=2, sort_keys=True) + "\n")
-    nd.write_camera(config.out, config.scene.intrinsics)
+    nd.write_camera(config.out, spec.intrinsics)  # the scene's K (drawn once when intrinsics vary)
 
     with RunLock(config.out, RECORD_NAME):
         remove_stale_temporaries([os.path.join(config.out, d) for d in ("frames", "nocs", STAGING_DIR)])

@@ -97,7 +97,9 @@ def test_camera_effects_blur_noise_white_balance_and_jpeg():
                 "shot_noise": 0.0, "read_noise": 0.0, "jpeg_quality": 0}
     assert np.abs(looks.apply_camera_effects(image, identity).astype(int) - image).max() <= 1
     blurred = looks.apply_camera_effects(image, {**identity, "blur": {"kind": "defocus", "sigma_px": 4.0}})
-    assert np.abs(np.diff(blurred.astype(float), axis=1)).mean() < 0.5 * np.abs(np.diff(image.astype(float), axis=1)).mean()
+    def sharpness(x):
+        return np.abs(np.diff(x.astype(float), axis=1)).mean()
+    assert sharpness(blurred) < 0.5 * sharpness(image)
     moved = looks.apply_camera_effects(image, {**identity, "blur": {"kind": "motion", "length_px": 12.0,
                                                                     "angle_deg": 0.0}})
     assert moved[:, 3].mean() > 10 and moved[:, 3].max() < 255  # lines smeared sideways
