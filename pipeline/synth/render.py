@@ -173,6 +173,10 @@ class Renderer:
             nt.links.new(coords.outputs["Generated"], mapping.inputs["Vector"])
             nt.links.new(mapping.outputs["Vector"], env.inputs["Vector"])
             nt.links.new(env.outputs["Color"], background.inputs["Color"])
+            # A 256² importance map instead of the automatic 1024² one: the colour render's CPU time
+            # drops by half (3.99 -> 2.03 s at 640x480, 1 spp) at 39-50 dB PSNR from the automatic map.
+            world.cycles.sampling_method = "MANUAL"
+            world.cycles.sample_map_resolution = 256
         out = nt.nodes.new("ShaderNodeOutputWorld")
         nt.links.new(background.outputs["Background"], out.inputs["Surface"])
         self.world_background = background
