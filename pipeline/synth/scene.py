@@ -57,9 +57,9 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.focal_jitter <= 2.0:
-            raise ValueError(f"focal jitter must be in [0, 2], got {self.focal_jitter}")
+            raise ValueError(f"--focal-jitter must be in [0, 2], got {self.focal_jitter}")
         if not 0.0 <= self.principal_jitter <= 0.25:
-            raise ValueError(f"principal point jitter must be in [0, 0.25], got {self.principal_jitter}")
+            raise ValueError(f"--principal-jitter must be in [0, 0.25], got {self.principal_jitter}")
         if self.appearance not in looks.APPEARANCES:
             raise ValueError(f"appearance must be one of {', '.join(looks.APPEARANCES)}, got {self.appearance!r}")
         if not 1 <= self.min_objects <= self.max_objects <= MAX_INSTANCES:

@@ -24,7 +24,7 @@ def test_image_intrinsics_stay_in_their_ranges():
     np.testing.assert_allclose([k.fy / SMALL_CAMERA.fy for k in drawn], factors)  # pixel aspect kept
     assert max(abs(k.cx - SMALL_CAMERA.cx) for k in drawn) <= 0.05 * SMALL_CAMERA.width
     assert {(k.width, k.height) for k in drawn} == {(SMALL_CAMERA.width, SMALL_CAMERA.height)}
-    with pytest.raises(ValueError, match="focal jitter"):
+    with pytest.raises(ValueError, match="--focal-jitter"):
         SceneConfig(focal_jitter=-0.1)
 
 
