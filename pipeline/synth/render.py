@@ -250,7 +250,8 @@ class Renderer:
         texture on the file's UVs, or per-vertex/per-face colours (attribute ``mesh_color``).
 
         Factors missing from the file: roughness 0.5, metallic 0 (not glTF's metallic default of
-        1, which would turn every untagged OBJ/PLY into metal).
+        1, which would turn every untagged OBJ/PLY into metal).  An OBJ texture (``map_Kd``)
+        replaces the diffuse colour ``Kd``; a glTF base-colour texture is multiplied by its factor.
         """
         import trimesh  # noqa: PLC0415
 
@@ -260,6 +261,8 @@ class Renderer:
             pbr = material.to_pbr() if hasattr(material, "to_pbr") else material
             factor = np.asarray(pbr.baseColorFactor if pbr.baseColorFactor is not None else [255] * 4, np.float64)
             factor = factor / 255.0 if factor.max() > 1.0 else factor
+            if pbr.baseColorTexture is not None and not isinstance(material, trimesh.visual.material.PBRMaterial):
+                factor = np.ones(4)  # OBJ: map_Kd replaces Kd (as Blender's OBJ importer does); glTF multiplies
             roughness = 0.5 if pbr.roughnessFactor is None else float(pbr.roughnessFactor)
             metallic = 0.0 if pbr.metallicFactor is None else float(pbr.metallicFactor)
             mat, nt, bsdf = self._principled(name, tuple(_srgb_to_linear(factor[:3])), roughness, metallic)

@@ -80,6 +80,7 @@ def _coloured_mug(tmp_path):
     uv = np.stack([np.arctan2(v[:, 0], v[:, 2]) / (2 * np.pi) + 0.5, v[:, 1] + 0.5], axis=1)
     textured = trimesh.Trimesh(v, whole.faces, process=False,
                                visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture)))
+    _write_mug(tmp_path / "obj", "tex.obj", textured)  # OBJ + MTL + PNG: map_Kd replaces trimesh's grey Kd
     return _write_mug(tmp_path / "blue", "blue.ply", blue), _write_mug(tmp_path / "tex", "tex.glb", textured)
 
 
@@ -145,3 +146,8 @@ def test_user_mesh_colours_and_textures_are_rendered(renderer, tmp_path):
     red = (pixels[:, 0] > 1.5 * pixels[:, 1] + 10).mean()
     green = (pixels[:, 1] > 1.5 * pixels[:, 0] + 10).mean()
     assert red > 0.1 and green > 0.1, (red, green)
+    obj_pixels = mug_pixels(load_user_mesh(tmp_path / "obj" / "mug" / "tex.obj", "mug"), azimuth=0.0)
+    # trimesh writes its grey default (0.4) as the OBJ's Kd and the GLB's baseColorFactor: glTF multiplies
+    # the texture by the factor, OBJ's map_Kd replaces Kd, so the OBJ mug is the brighter one.
+    assert np.median(obj_pixels.max(axis=1)) > 1.5 * np.median(pixels.max(axis=1)), "OBJ texture darkened by Kd"
+    assert (obj_pixels[:, 0] > 1.5 * obj_pixels[:, 1] + 10).mean() > 0.1
