@@ -101,7 +101,7 @@ def add_run_options(p: argparse.ArgumentParser, batch: bool = False) -> None:
                      help="use the ground-truth masks of a generated (NOCS-layout) sequence as detections")
     det.add_argument("--min-score", type=float, default=None,
                      help="drop detections below this score (default: 0 for files and GT masks, 0.3 for the detector)")
-    sc = p.add_argument_group("metric scale and smoothing")
+    sc = p.add_argument_group("metric scale, smoothing and fusion")
     sc.add_argument("--object-size", action="append", metavar="CATEGORY[.AXIS]=METRES",
                     help="known size for every object of a category: box diagonal (mug=0.17) or one extent "
                          "along an object axis (mug.y=0.095 = 9.5 cm tall); repeatable")
@@ -109,6 +109,10 @@ def add_run_options(p: argparse.ArgumentParser, batch: bool = False) -> None:
                     help="known size of one track (ids from poses.jsonl); repeatable")
     sc.add_argument("--smooth", type=float, default=0.0, metavar="SIGMA_FRAMES",
                     help="temporal smoothing width in frames (0 = off); symmetric objects keep free spin")
+    sc.add_argument("--fuse", choices=("auto", "on", "off"), default="auto",
+                    help="sequence fusion: solve the camera path (structure from motion), give each static object "
+                         "one world pose (OUT/world.json) and write it in every frame (source 'fused'); "
+                         "auto (default): on for >= 8 frames with a moving camera")
     out = p.add_argument_group("outputs")
     out.add_argument("--no-overlays", action="store_true", help="skip overlay images and video")
     out.add_argument("--no-video", action="store_true", help="skip the overlay video")
@@ -166,7 +170,7 @@ def config_from_args(args: argparse.Namespace):
         smooth_sigma=args.smooth, min_score=min_score, device=args.device, batch_size=args.batch_size,
         chunk_frames=args.chunk_frames, overlays=not args.no_overlays, video=not args.no_video,
         heatmap=args.heatmap, fps=args.fps, bop_scene_id=args.bop_scene_id, resume=args.resume,
-        overwrite=args.overwrite, progress=args.progress)
+        overwrite=args.overwrite, progress=args.progress, fuse=args.fuse)
 
 
 def _set_threads(threads: int | None) -> None:

@@ -14,8 +14,8 @@ from .camera import (CAMERA25, REAL275, BlenderCameraParams, Intrinsics, K_from_
                      blender_camera_from_K, depth_to_points, project)
 from .nocs import (camera_to_nocs, decode_coord_png, encode_coord_png, nocs_to_camera, normalise_points,
                    tight_box)
-from .rotation import (allocentric_to_egocentric, closest_y_symmetric_rotation, egocentric_to_allocentric,
+from .rotation import (align_about_y, allocentric_to_egocentric, closest_y_symmetric_rotation, egocentric_to_allocentric,
                        axis_angle_to_matrix, geodesic_angle_deg, matrix_to_rot6d, rot6d_to_matrix, rot_x, rot_y, rot_z,
-                       y_axis_angle_deg)
+                       y_axis_angle_deg, project_to_rotation)
 
 __all__ = [name for name in dir() if not name.startswith("_")]

@@ -112,3 +112,21 @@ def closest_y_symmetric_rotation(R_gt: np.ndarray, R_pred: np.ndarray, steps: in
     """Among ``R_gt · R_y(360°·k/steps)``, the rotation closest to ``R_pred`` (3×3 each)."""
     candidates = np.asarray(R_gt, dtype=np.float64) @ rot_y(np.arange(steps) * 360.0 / steps)
     return candidates[int(np.argmin(geodesic_angle_deg(candidates, R_pred)))]
+
+
+def align_about_y(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+    """The rotation ``R·R_y(θ)`` closest (geodesic) to ``R_ref``, in closed form (3×3 each).
+
+    With A = R_refᵀR, tr(A·R_y(θ)) = (A00 + A22)cos θ + (A20 − A02)sin θ + A11 is maximal at
+    θ = atan2(A20 − A02, A00 + A22).
+    """
+    A = np.asarray(R_ref, dtype=np.float64).T @ np.asarray(R, dtype=np.float64)
+    theta = np.arctan2(A[2, 0] - A[0, 2], A[0, 0] + A[2, 2])
+    return np.asarray(R, dtype=np.float64) @ rot_y(np.degrees(theta))
+
+
+def project_to_rotation(M: np.ndarray) -> np.ndarray:
+    """Closest rotation (Frobenius) to a 3×3 matrix, det +1."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt

@@ -29,7 +29,7 @@ MANIFEST_FORMAT = "lapose-run-manifest"
 MANIFEST_VERSION = 1
 
 #: Everything the pipeline writes under OUT (removed by --overwrite, nothing else is).
-OWNED_PATHS: tuple[str, ...] = ("manifest.json", "poses.jsonl", "summary.json", "cache", "overlays",
+OWNED_PATHS: tuple[str, ...] = ("manifest.json", "poses.jsonl", "world.json", "summary.json", "cache", "overlays",
                                 "heatmaps", "overlay.mp4", "exports", "scene.blend", "scene.blend1")
 
 

@@ -32,12 +32,16 @@ from lapose.categories import CATEGORIES, category, is_symmetric
 from lapose.formats.atomic import atomic_write_bytes
 from lapose.formats.poses import FramePoses, ModelInfo, PoseFormatError, PoseInstance, check_record, write_poses
 
-from . import exports, overlays
+from . import exports, fusion, overlays
 from .camera import CameraModel, check_size, resolve_camera
+from lapose.formats.world import WORLD_FILE, write_world
+from lapose.fusion import FusionConfig
+
 from .detections import DetectionSet, InstanceDetection, load_detections, load_gt_detections
 from .inputs import FrameReader, FrameReadError, FrameRef, frame_size, list_frames
 from .manifest import RunManifest, atomic_write_json, file_sha256, prepare_output
 from .scale import KnownSize, track_scale
+from .sfm import SfmConfig, SfmResult
 from .smoothing import smooth_track
 from .tracking import TrackerConfig, TrackInput, merge_duplicates, track_objects
 
@@ -78,7 +82,8 @@ class InstanceDetector(Protocol):
 class RunConfig:
     """Everything ``lapose run`` was asked to do (paths as given by the user).
 
-    ``object_sizes`` / ``track_sizes``: known sizes (see :mod:`.scale`); ``smooth_sigma``:
+    ``object_sizes`` / ``track_sizes``: known sizes (see :mod:`.scale`); ``fuse``: sequence
+    fusion (camera path by SfM, one world pose per static object; :mod:`.fusion`); ``smooth_sigma``:
     Gaussian smoothing width in frames (0 = off); ``chunk_frames``: frames per batched model
     call and per manifest update; ``min_score``: a track is kept only if one of its detections reaches
     it (detections down to ``tracker.low_score`` may continue such a track; lower ones are dropped).
@@ -109,6 +114,9 @@ class RunConfig:
     resume: bool = False
     overwrite: bool = False
     progress: str = "auto"  # auto | bar | log | none
+    fuse: str = "auto"  # auto | on | off (see pipeline/run/fusion.py)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
 
 
 @dataclass
@@ -127,6 +135,8 @@ class RunSummary:
     processed_frames: int = 0
     inference_seconds: float = 0.0
     nothing_to_do: bool = False
+    fusion: dict = field(default_factory=dict)
+    fusion_text: str = ""
 
     @property
     def objects_per_second(self) -> float:
@@ -146,6 +156,8 @@ class RunSummary:
             lines.append(f"  FAILED {label}: {err}")
         if len(self.failed) > 20:
             lines.append(f"  ... and {len(self.failed) - 20} more failed frames (see manifest.json)")
+        if self.fusion_text:
+            lines.append("  " + self.fusion_text)
         lines.append(f"  outputs in {self.out}")
         return "\n".join(lines)
 
@@ -332,6 +344,8 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         raise ValueError("give only one of --detections, --detector and --gt-masks")
     if cfg.chunk_frames < 1 or cfg.batch_size < 1:
         raise ValueError("--chunk-frames and --batch-size must be at least 1")
+    if cfg.fuse not in fusion.FUSE_MODES:
+        raise ValueError(f"--fuse must be one of {', '.join(fusion.FUSE_MODES)}, got {cfg.fuse!r}")
     frames = list_frames(cfg.input)
     with FrameReader() as reader:
         size = _first_frame_size(frames, reader)
@@ -380,6 +394,7 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         "track_sizes": {str(k): v.to_text() for k, v in sorted(cfg.track_sizes.items())},
         "smooth_sigma": cfg.smooth_sigma, "tracker": asdict(cfg.tracker),
         "overlays": cfg.overlays, "video": cfg.video, "heatmap": cfg.heatmap, "bop_scene_id": cfg.bop_scene_id,
+        "fuse": cfg.fuse, "fusion": asdict(cfg.fusion), "sfm": asdict(cfg.sfm),
     }
     return PreparedRun(cfg, frames, size, camera, detections, checkpoint, scale_checkpoint, detector_ckpt,
                        inference, post)
@@ -487,10 +502,21 @@ def finish_run(run: OpenRun, model_info: ModelInfo, estimator: Estimator) -> Run
     ``estimator`` poses again the detections whose category the tracking vote changed."""
     prep, manifest, out, summary, stage = run.prep, run.manifest, run.out, run.summary, run.stage
     cfg = prep.config
+    t_sfm = time.perf_counter()
+    sfm, sfm_reused, skip_reason = camera_path(prep, manifest, out)
+    stage["sfm"] = time.perf_counter() - t_sfm
     t_post = time.perf_counter()
-    frames_poses, n_tracks, extras, orders = build_poses(prep, manifest, out, model_info, estimator)
+    frames_poses, n_tracks, extras, orders, fused = build_poses(prep, manifest, out, model_info, estimator, sfm,
+                                                                sfm_reused, skip_reason)
+    stage["fusion"] = float(fused.report.get("seconds", 0.0))
     write_poses(out / "poses.jsonl", frames_poses)
-    stage["write"] += time.perf_counter() - t_post
+    if fused.world is not None:
+        write_world(out / WORLD_FILE, fused.world)
+    elif (out / WORLD_FILE).exists():  # a resumed run that no longer fuses must not leave a stale world
+        (out / WORLD_FILE).unlink()
+    manifest.data["fusion"] = fused.report
+    summary.fusion, summary.fusion_text = fused.report, fused.text()
+    stage["write"] += time.perf_counter() - t_post - stage["fusion"]
     t_exp = time.perf_counter()
     write_exports(prep, manifest, out, frames_poses, extras)
     stage["export"] = time.perf_counter() - t_exp
@@ -623,14 +649,38 @@ def _rel_image(ref: FrameRef, out: Path) -> str:
         return path
 
 
-def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info: ModelInfo,
-                estimator: Estimator) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]]]:
-    """Tracking, per-track scale and smoothing over the cached frames → one FramePoses per frame.
+def camera_path(prep: PreparedRun, manifest: RunManifest, out: Path) -> tuple[SfmResult | None, bool, str]:
+    """The SfM of the run's frames when fusion is wanted: (result or None, reused, why not)."""
+    cfg = prep.config
+    wanted, reason = fusion.decide(cfg.fuse, len(prep.frames))
+    if not wanted:
+        return None, False, reason
+    try:
+        Ks = {tuple(np.round(prep.camera.for_frame(r.name, r.index).K, 9).ravel()) for r in prep.frames}
+    except ValueError as exc:
+        return None, False, f"no intrinsics for every frame ({exc})"
+    if len(Ks) != 1:
+        return None, False, "the intrinsics change between frames (fusion needs one camera)"
+    K = prep.camera.for_frame(prep.frames[0].name, prep.frames[0].index).K
+    reader = FrameReader()
+    try:
+        frames = [(r.index, r.label, (lambda r=r: reader.read(r))) for r in prep.frames]
+        result, reused = fusion.run_sfm(frames, K, out / "cache" / "sfm", cfg.sfm)
+    finally:
+        reader.close()
+    return result, reused, ""
+
+
+def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info: ModelInfo, estimator: Estimator,
+                sfm: SfmResult | None = None, sfm_reused: bool = False, skip_reason: str = "--fuse off",
+                ) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]], fusion.FusionOutcome]:
+    """Tracking, per-track scale, smoothing and sequence fusion over the cached frames → one FramePoses per frame.
 
     Detections whose category the track vote changed are posed again by ``estimator`` with the
     track's category (the pose network is category-aware).  Also returns the NOCS pass-through
-    fields per frame and, per frame, the cache index of each written instance (instances are
-    written sorted by track id).
+    fields per frame, per frame the cache index of each written instance (instances are written
+    sorted by track id), and the fusion outcome (world + report; ``sfm`` None: no fusion,
+    ``skip_reason`` says why).
     """
     cfg = prep.config
     cached = {}
@@ -665,12 +715,18 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
     redone = _repose(prep, estimator, cached, relabelled)
     pose = lambda f, i: redone.get((f, i)) or (cached[f].R[i], cached[f].t_norm[i], cached[f].s_norm[i],  # noqa: E731
                                                float(cached[f].d[i]), _cached_uncertainty(cached[f], i))
-    poses_by_obs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float, dict]] = {}
+    # (R, t_norm, s_norm, d, extra, uncertainty, source) per observation
+    poses_by_obs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float, dict, dict, str]] = {}
+    fusion_input: dict[int, tuple[str, list[fusion.Observation]]] = {}
+    track_scales: dict[int, tuple[float, str]] = {}
     for tid, obs in tracks.items():
         cat_name = category(result.categories[tid]).name
         d_frames = np.array([pose(f, i)[3] for f, i in obs])
         s_frames = np.array([pose(f, i)[2] for f, i in obs])
         scale = track_scale(tid, cat_name, d_frames, s_frames, cfg.object_sizes, cfg.track_sizes)
+        track_scales[tid] = (scale.d, scale.source)
+        fusion_input[tid] = (cat_name, [fusion.Observation(f, *pose(f, i)[:3], pose(f, i)[3], _sigma2(pose(f, i)[4]))
+                                        for f, i in obs])
         R = np.array([pose(f, i)[0] for f, i in obs])
         t_norm = np.array([pose(f, i)[1] for f, i in obs])
         if cfg.smooth_sigma > 0:
@@ -687,7 +743,11 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
             detected = int(cached[f].class_ids[i])
             if detected != result.categories[tid]:
                 info["detected_category"] = category(detected).name  # relabelled by the track's vote
-            poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info, pose(f, i)[4])
+            poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info, pose(f, i)[4], "model")
+
+    fused = fusion.fuse(cfg.fuse, sfm, sfm_reused, skip_reason, fusion_input, track_scales,
+                        [(r.index, _rel_image(r, out), r.video_frame) for r in prep.frames], cfg.fusion)
+    _apply_fusion(fused, tracks, poses_by_obs)
 
     frames_out: list[FramePoses] = []
     extras: dict[int, dict] = {}
@@ -711,11 +771,11 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
                        key=lambda i: tracks_ids[ref.index][i])
         for i in order:
             tid = tracks_ids[ref.index][i]
-            R, t_norm, s_norm, d, info, unc = poses_by_obs[(ref.index, i)]
+            R, t_norm, s_norm, d, info, unc, source = poses_by_obs[(ref.index, i)]
             instances.append(PoseInstance(
                 track_id=tid, category=category(result.categories[tid]).name, R=R, t_norm=t_norm, s_norm=s_norm,
                 d=d, score=float(np.clip(c.scores[i], 0.0, 1.0)), bbox=c.bboxes[i].astype(np.float64),
-                uncertainty=unc or None, source="model", model=model_info, extra=info))
+                uncertainty=unc or None, source=source, model=model_info, extra=info))
         record = FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], instances, ref.video_frame,
                             extra={"status": "done"})
         try:
@@ -730,7 +790,40 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
         frames_out.append(record)
         if prep.detections is not None:
             extras[ref.index] = prep.detections.extras_for(ref)
-    return frames_out, len(tracks), extras, orders
+    return frames_out, len(tracks), extras, orders, fused
+
+
+def _sigma2(uncertainty: dict[str, float]) -> float:
+    """Mean predicted σ² over an instance's streams (NaN when none), the fusion weight's input."""
+    values = [v for v in uncertainty.values() if np.isfinite(v)]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _apply_fusion(fused: fusion.FusionOutcome, tracks: dict[int, list[tuple[int, int]]],
+                  poses_by_obs: dict[tuple[int, int], tuple]) -> None:
+    """Replace the per-frame poses of fused tracks by the fused one (the per-frame estimate goes
+    under ``extra.per_frame``); frames of a fused track without a camera keep their own rotation
+    and t_norm but take the fused scale and shape, so the object keeps one size."""
+    fused_scale = {tid: (s_norm, d) for (_, tid), (_, _, s_norm, d, _) in fused.poses.items()}
+    for tid, obs in tracks.items():
+        if tid not in fused_scale:
+            continue
+        for f, i in obs:
+            if (f, i) not in poses_by_obs:
+                continue
+            R, t_norm, s_norm, d, info, unc, _ = poses_by_obs[(f, i)]
+            per_frame = {"R": np.asarray(R).tolist(), "t_norm": np.asarray(t_norm).tolist(),
+                         "s_norm": np.asarray(s_norm).tolist(), "d": float(d)}
+            if (f, tid) in fused.poses:
+                R_f, t_norm_f, s_norm_f, d_f, extra = fused.poses[(f, tid)]
+                poses_by_obs[(f, i)] = (R_f, t_norm_f, s_norm_f, d_f,
+                                        {**info, **extra, "scale_source": fused.report.get("scale_source"),
+                                         "per_frame": per_frame}, unc, "fused")
+            else:
+                s_norm_f, d_f = fused_scale[tid]
+                poses_by_obs[(f, i)] = (R, t_norm, s_norm_f, d_f,
+                                        {**info, "fusion": {"note": "frame without camera: per-frame pose, fused size"},
+                                         "per_frame": per_frame}, unc, "model")
 
 
 def _cached_uncertainty(c: _Cached, i: int) -> dict[str, float]:

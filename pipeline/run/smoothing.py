@@ -12,18 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lapose.geometry import rot_y
-
-
-def align_about_y(R: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
-    """The rotation ``R·R_y(θ)`` closest (geodesic) to ``R_ref``, in closed form (3×3 each).
-
-    With A = R_refᵀR, tr(A·R_y(θ)) = (A00 + A22)cos θ + (A20 − A02)sin θ + A11 is maximal at
-    θ = atan2(A20 − A02, A00 + A22).
-    """
-    A = np.asarray(R_ref, dtype=np.float64).T @ np.asarray(R, dtype=np.float64)
-    theta = np.arctan2(A[2, 0] - A[0, 2], A[0, 0] + A[2, 2])
-    return np.asarray(R, dtype=np.float64) @ rot_y(np.degrees(theta))
+from lapose.geometry import align_about_y, project_to_rotation
 
 
 def make_symmetric_consistent(R: np.ndarray) -> np.ndarray:
@@ -32,13 +21,6 @@ def make_symmetric_consistent(R: np.ndarray) -> np.ndarray:
     for i in range(1, len(out)):
         out[i] = align_about_y(out[i], out[i - 1])
     return out
-
-
-def project_to_rotation(M: np.ndarray) -> np.ndarray:
-    """Closest rotation (Frobenius) to a 3×3 matrix, det +1."""
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
 
 
 def smooth_track(frames: np.ndarray, R: np.ndarray, t_norm: np.ndarray, sigma: float,
