@@ -4,8 +4,15 @@ World frame (documented in docs/blender_addon.md): the LaPose camera sits at the
 looking along world +Y with world +Z up, i.e. its OpenCV camera-to-world rotation is
 ``look_at_cv((0,0,0), (0,1,0), up=(0,0,1))``.  An object pose (R, t) in the OpenCV camera frame
 becomes ``matrix_world = T_world_cv · [R | t] · diag(scale)``.  Export always converts back with
-the camera's *current* matrix_world, so moving the camera moves nothing in the exported poses'
-frame of reference except what the camera sees.
+the camera's matrix_world *at that frame*, so moving the camera moves nothing in the exported
+poses' frame of reference except what the camera sees.
+
+With a ``world.json`` beside the poses file (sequence fusion; ``poses.jsonl`` pairs with
+``world.json``, any other ``NAME.jsonl`` with ``NAME.world.json``) the Blender world *is* that
+world (z up, metres): the camera is animated along the solved path (registered frames keyed,
+the others hold the previous pose) and every fused object is **one static proxy** at its
+``T_world_obj``.  Editing that proxy once changes its pose in every registered frame; export
+derives each frame's pose from it and writes the corrected world next to the poses.
 """
 from __future__ import annotations
 
@@ -22,6 +29,7 @@ from ._lapose import categories as lp_categories
 from ._lapose.blender.camera import apply_intrinsics as lp_apply_intrinsics
 from ._lapose.blender.mesh import mesh_from_triangles
 from ._lapose.formats import poses as poses_format
+from ._lapose.formats import world as world_format
 from ._lapose.geometry import (Intrinsics, blender_camera_matrix_world,
                                cv_camera_from_blender_matrix_world, look_at_cv)
 from . import proxy_meshes
@@ -32,6 +40,7 @@ TAG = "lapose_role"          # custom property marking the objects this add-on o
 TRACK_KEY = "lapose_track"
 FRAMES_KEY = "lapose_frames"  # per proxy: {frame: {"orig": instance JSON, "d": metres}}
 EXTENT_KEY = "lapose_mesh_extent"
+WORLD_KEY = "lapose_world"    # on the root: the imported world.json (JSON text); on a proxy: True when static
 
 #: Category colours (linear RGB) for proxies and the panel.
 CATEGORY_COLOURS = {
@@ -51,9 +60,19 @@ def apply_intrinsics(scene: bpy.types.Scene, cam: bpy.types.Camera, intr: Intrin
     lp_apply_intrinsics(scene.render, cam, intr, clip_end=1000.0)
 
 
-def camera_T_world_cv(cam_obj: bpy.types.Object) -> np.ndarray:
-    """OpenCV camera-to-world 4×4 of a Blender camera object (from its current matrix_world)."""
+def camera_T_world_cv(cam_obj: bpy.types.Object, frame: int | None = None) -> np.ndarray:
+    """OpenCV camera-to-world 4×4 of a Blender camera object: at ``frame`` when the camera is
+    animated along a solved path (its keys), else from its current matrix_world."""
+    if frame is not None and cam_obj.get(WORLD_KEY) and find_fcurve(cam_obj, "location", 0) is not None:
+        loc, quat, _ = keyed_pose(cam_obj, frame)
+        M = Matrix.Translation(loc) @ Quaternion(quat).normalized().to_matrix().to_4x4()
+        return cv_camera_from_blender_matrix_world(np.array(M, dtype=np.float64))
     return cv_camera_from_blender_matrix_world(np.array(cam_obj.matrix_world, dtype=np.float64))
+
+
+def is_world_proxy(obj: bpy.types.Object) -> bool:
+    """True for the static proxy of an object fused over the sequence (world.json)."""
+    return bool(obj.get(WORLD_KEY, False))
 
 
 def ensure_camera(scene: bpy.types.Scene, root: bpy.types.Collection) -> bpy.types.Object:
@@ -358,9 +377,12 @@ def set_frame_d(obj: bpy.types.Object, frame: int, d: float) -> None:
 
 
 def current_pose(obj: bpy.types.Object, cam_obj: bpy.types.Object, frame: int):
-    """(R, t, size) of a proxy at ``frame`` in the camera's OpenCV frame (metres)."""
-    loc, quat, scale = keyed_pose(obj, frame)
-    return world_to_pose(camera_T_world_cv(cam_obj), loc, quat, scale, obj.data[EXTENT_KEY])
+    """(R, t, size) of a proxy at ``frame`` in that frame's camera's OpenCV frame (metres)."""
+    if is_world_proxy(obj):
+        loc, quat, scale = np.array(obj.location), np.array(obj.rotation_quaternion), np.array(obj.scale)
+    else:
+        loc, quat, scale = keyed_pose(obj, frame)
+    return world_to_pose(camera_T_world_cv(cam_obj, frame), loc, quat, scale, obj.data[EXTENT_KEY])
 
 
 def find_root(scene: bpy.types.Scene) -> bpy.types.Collection | None:
@@ -381,15 +403,80 @@ def lapose_camera(scene: bpy.types.Scene) -> bpy.types.Object | None:
 
 
 # --------------------------------------------------------------------------------------
+# World (sequence fusion)
+# --------------------------------------------------------------------------------------
+def world_path_for(poses_path: str) -> str:
+    """The world.json that belongs to a poses file: ``NAME.world.json``, or ``world.json`` for ``poses.jsonl``."""
+    folder, name = os.path.split(poses_path)
+    stem = name[:-6] if name.endswith(".jsonl") else os.path.splitext(name)[0]
+    own = os.path.join(folder, f"{stem}.world.json")
+    if os.path.exists(own) or stem != "poses":
+        return own
+    return os.path.join(folder, world_format.WORLD_FILE)
+
+
+def read_world_for(poses_path: str):
+    """The metric World of a poses file, or None (no world.json, or one without a metric scale)."""
+    path = world_path_for(poses_path)
+    if not os.path.exists(path):
+        return None
+    world = world_format.read_world(path)
+    return world if world.scale_source != "none" else None
+
+
+def camera_path(world, frames: list) -> dict[int, np.ndarray]:
+    """OpenCV camera-to-world per imported frame along the solved path: a frame without a camera
+    holds the previous one (the first registered before it), as the camera's constant keys do."""
+    registered = {f.frame: f.T_world_cam for f in world.frames if f.T_world_cam is not None}
+    order = sorted(registered)
+    out = {}
+    for f in frames:
+        before = [k for k in order if k <= f.frame]
+        out[f.frame] = registered[before[-1] if before else order[0]]
+    return out
+
+
+def animate_camera(cam_obj: bpy.types.Object, world) -> list[int]:
+    """Key the camera along the solved path (registered frames, constant interpolation); returns them."""
+    clear_keys(cam_obj)
+    cam_obj.rotation_mode = "QUATERNION"
+    frames, locs, quats, prev = [], [], [], None
+    for rec in world.frames:
+        if rec.T_world_cam is None:
+            continue
+        M = Matrix(blender_camera_matrix_world(rec.T_world_cam).tolist())
+        loc, quat, _ = M.decompose()
+        if prev is not None and prev.dot(quat) < 0:
+            quat.negate()
+        prev = quat
+        frames.append(rec.frame)
+        locs.append(list(loc))
+        quats.append(list(quat))
+    set_keys(cam_obj, "location", np.array(frames), locs, "CONSTANT")
+    set_keys(cam_obj, "rotation_quaternion", np.array(frames), quats, "CONSTANT")
+    cam_obj[WORLD_KEY] = True
+    return frames
+
+
+def imported_world(scene: bpy.types.Scene):
+    """The World imported with the poses (None without one)."""
+    root = find_root(scene)
+    raw = "" if root is None else root.get(WORLD_KEY, "")
+    return world_format.World.from_json(json.loads(raw)) if raw else None
+
+
+# --------------------------------------------------------------------------------------
 # Import
 # --------------------------------------------------------------------------------------
 def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX",
                  with_footage: bool = True) -> dict:
     """Build or update the LaPose setup of ``scene`` from a poses.jsonl file.
 
-    Returns a summary ``{"frames", "tracks", "created", "updated", "removed"}``.
+    Returns a summary ``{"frames", "tracks", "created", "updated", "removed", "world_objects"}``.
     Re-importing updates the same camera and proxies in place (keys are replaced, tracks that
-    disappeared are removed); nothing is duplicated.
+    disappeared are removed); nothing is duplicated.  With the file's world.json (see
+    :func:`world_path_for`) the camera follows the solved path and each fused object is one
+    static proxy; without it everything is keyed per frame from a fixed camera.
     """
     filepath = os.path.abspath(bpy.path.abspath(filepath))
     frames = poses_format.read_poses(filepath)
@@ -412,7 +499,20 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     cam_obj = ensure_camera(scene, root)
     apply_intrinsics(scene, cam_obj.data, intr)
     cam_obj["lapose_K"] = json.dumps({"K": K0.tolist(), "width": intr.width, "height": intr.height})
-    T_world_cv = camera_T_world_cv(cam_obj)
+    world = read_world_for(filepath)
+    if world is not None:
+        animate_camera(cam_obj, world)
+        cameras = camera_path(world, frames)
+        static = {o.track_id: o for o in world.objects}
+        root[WORLD_KEY] = json.dumps(world.to_json())
+    else:
+        if cam_obj.get(WORLD_KEY):   # re-import without a world: back to the fixed camera
+            clear_keys(cam_obj)
+            cam_obj[WORLD_KEY] = False
+            cam_obj.matrix_world = Matrix(blender_camera_matrix_world(DEFAULT_T_WORLD_CV).tolist())
+        cameras = {f.frame: camera_T_world_cv(cam_obj) for f in frames}
+        static = {}
+        root[WORLD_KEY] = ""
 
     scene.frame_start, scene.frame_end = frames[0].frame, frames[-1].frame
 
@@ -433,7 +533,7 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     for track_id, items in sorted(tracks.items()):
         obj = existing.pop(track_id, None)
         created, updated = created + (obj is None), updated + (obj is not None)
-        _build_proxy(root, obj, track_id, items, proxy_shape, T_world_cv, all_frames)
+        _build_proxy(root, obj, track_id, items, proxy_shape, cameras.__getitem__, all_frames, static.get(track_id))
     removed = 0
     for obj in existing.values():
         bpy.data.objects.remove(obj)
@@ -446,7 +546,7 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
                                          for f in frames])
     scene.frame_set(frames[0].frame)
     return {"frames": len(frames), "tracks": len(tracks), "created": created, "updated": updated,
-            "removed": removed}
+            "removed": removed, "world_objects": len(static)}
 
 
 def _tracks_of(frames: list, filepath: str) -> dict[int, list]:
@@ -462,8 +562,12 @@ def _tracks_of(frames: list, filepath: str) -> dict[int, list]:
 
 
 def _build_proxy(root: bpy.types.Collection, obj: bpy.types.Object | None, track_id: int, items: list,
-                 proxy_shape: str, T_world_cv: np.ndarray, all_frames: np.ndarray) -> bpy.types.Object:
-    """Create (``obj`` None) or re-key the proxy of one track from its ``(frame, instance)`` items."""
+                 proxy_shape: str, camera_at, all_frames: np.ndarray, fused=None) -> bpy.types.Object:
+    """Create (``obj`` None) or re-key the proxy of one track from its ``(frame, instance)`` items.
+
+    ``camera_at(frame)``: the OpenCV camera-to-world of that frame.  With ``fused`` (the track's
+    world.json object) the proxy is static at its world pose instead of keyed per frame.
+    """
     category = items[0][1].category
     mesh, extent = proxy_mesh(category, proxy_shape)
     if obj is not None and obj.data is not mesh:
@@ -483,11 +587,19 @@ def _build_proxy(root: bpy.types.Collection, obj: bpy.types.Object | None, track
         coll.objects.link(obj)
     obj.rotation_mode = "QUATERNION"
     obj.show_wire = True
+    obj[WORLD_KEY] = fused is not None
+    store_frames_data(obj, {f: {"orig": inst.to_json(), "d": inst.d} for f, inst in items})
+    if fused is not None:   # one pose in the world, every frame
+        obj.location = fused.T_world_obj[:3, 3].tolist()
+        obj.rotation_quaternion = Matrix(fused.T_world_obj[:3, :3].tolist()).to_quaternion()
+        obj.scale = (fused.size / extent).tolist()
+        obj.hide_render = obj.hide_viewport = False
+        return obj
     frame_ids = np.array([f for f, _ in items])
     locs, quats, scales = [], [], []
     prev = None
-    for _, inst in items:
-        loc, quat, scale = pose_to_world(T_world_cv, inst.R, inst.t, inst.size, extent)
+    for f, inst in items:
+        loc, quat, scale = pose_to_world(camera_at(f), inst.R, inst.t, inst.size, extent)
         if prev is not None and prev.dot(quat) < 0:   # keep quaternions on one hemisphere
             quat.negate()
         prev = quat
@@ -502,7 +614,6 @@ def _build_proxy(root: bpy.types.Collection, obj: bpy.types.Object | None, track
     hidden = (~present).astype(np.float64)[:, None]
     set_keys(obj, "hide_render", all_frames, hidden, "CONSTANT")
     set_keys(obj, "hide_viewport", all_frames, hidden, "CONSTANT")
-    store_frames_data(obj, {f: {"orig": inst.to_json(), "d": inst.d} for f, inst in items})
     return obj
 
 
@@ -529,12 +640,11 @@ def add_tracks(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX") 
     tracks = _tracks_of(frames, filepath)
     next_id = max(proxies(scene), default=0) + 1
     all_frames = np.arange(min(records), max(records) + 1)
-    T_world_cv = camera_T_world_cv(cam_obj)
     added = []
     for old_id, items in sorted(tracks.items()):
         new_id = next_id + len(added)
         items = [(f, replace(inst, track_id=new_id)) for f, inst in items]
-        _build_proxy(root, None, new_id, items, proxy_shape, T_world_cv, all_frames)
+        _build_proxy(root, None, new_id, items, proxy_shape, lambda f: camera_T_world_cv(cam_obj, f), all_frames)
         added.append(new_id)
     return added
 

@@ -12,6 +12,7 @@ from . import blender_io as bio
 from . import review
 from ._lapose.categories import category as category_info
 from ._lapose.formats import poses as poses_format
+from ._lapose.formats import world as world_format
 from ._lapose.geometry import Intrinsics, mask_to_bbox
 
 #: A keyed pose within these tolerances of the stored original counts as unchanged; F-curves hold
@@ -33,6 +34,9 @@ class SceneSnapshot:
         self.proxies = sorted(bio.proxies(scene).items())
         self.frames = {track: bio.frames_data(obj) for track, obj in self.proxies}
         self.items = {(item.track_id, item.frame): item for item in scene.lapose.items}
+        self.world = bio.imported_world(scene)
+        self.registered = set() if self.world is None else \
+            {f.frame for f in self.world.frames if f.T_world_cam is not None}
 
 
 def corrected_instances(scene, frame: int, snapshot: SceneSnapshot | None = None) -> list[poses_format.PoseInstance]:
@@ -45,6 +49,9 @@ def corrected_instances(scene, frame: int, snapshot: SceneSnapshot | None = None
             continue
         orig = poses_format.PoseInstance.from_json(data[frame]["orig"])
         d = data[frame]["d"]
+        if bio.is_world_proxy(obj) and frame not in snap.registered:
+            out.append(orig)   # no camera in this frame: the fused proxy says nothing about it
+            continue
         R, t, size = bio.current_pose(obj, snap.camera, frame)
         item = snap.items.get((track_id, frame))
         verified = bool(item.verified) if item is not None else orig.verified
@@ -101,7 +108,55 @@ def export_poses(scene, filepath: str, overwrite: bool = False) -> Path:
             frame=rec["frame"], image=image, K=rec["K"], width=rec["width"], height=rec["height"],
             instances=corrected_instances(scene, rec["frame"], snapshot), video_frame=rec.get("video_frame"),
             extra=rec.get("extra")))
-    return poses_format.write_poses(target, frames, overwrite=True)
+    written = poses_format.write_poses(target, frames, overwrite=True)
+    if snapshot.world is not None:
+        export_world(snapshot, bio.world_path_for(str(target)), overwrite)
+    return written
+
+
+def export_world(snapshot: SceneSnapshot, filepath: str, overwrite: bool = False) -> Path:
+    """The imported world with each fused object at its proxy's current world pose.
+
+    An object whose proxy moved gets ``source: "human"``; the camera path is kept.  Written as
+    the world file of the exported poses (``NAME.world.json``), never over the imported one.
+    """
+    target = Path(filepath)
+    src = bio.world_path_for(bio.source_path(snapshot.scene))
+    if os.path.exists(src) and target.exists() and os.path.samefile(src, target):
+        raise ValueError(f"refusing to overwrite the imported world file {target}; choose another poses file name")
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} exists; enable overwrite or choose another name")
+    world = snapshot.world
+    proxies = dict(snapshot.proxies)
+    objects = []
+    for obj in world.objects:
+        proxy = proxies.get(obj.track_id)
+        if proxy is None or not bio.is_world_proxy(proxy):
+            continue
+        extent = np.asarray(proxy.data[bio.EXTENT_KEY], dtype=np.float64)
+        T = np.eye(4)
+        q = proxy.rotation_quaternion.normalized()
+        T[:3, :3] = np.array(q.to_matrix(), dtype=np.float64)
+        u, _, vt = np.linalg.svd(T[:3, :3])   # float32 channels: exactly orthonormal for the check
+        T[:3, :3] = u @ vt
+        T[:3, 3] = np.array(proxy.location, dtype=np.float64)
+        size = np.array(proxy.scale, dtype=np.float64) * extent
+        ds = [fd["d"] for fd in snapshot.frames[obj.track_id].values()]
+        d = float(np.median(ds)) if ds else obj.d
+        moved = not (_same(T, obj.T_world_obj, UNCHANGED_TRANSLATION_TOL) and _same(size, obj.size, UNCHANGED_TRANSLATION_TOL)
+                     and d == obj.d)
+        objects.append(world_format.WorldObject(obj.track_id, obj.category, T if moved else obj.T_world_obj,
+                                                size if moved else obj.size, d, obj.frames,
+                                                "human" if moved else obj.source, obj.extra))
+    image_dir = Path(bio.source_path(snapshot.scene)).parent
+    frames = []
+    for rec in world.frames:   # image paths relative to the new file's folder, like the poses
+        image = rec.image
+        if not os.path.isabs(image):
+            image = os.path.relpath(os.path.normpath(image_dir / image), target.parent)
+        frames.append(world_format.WorldFrame(rec.frame, image, rec.T_world_cam, rec.video_frame, rec.status))
+    return world_format.write_world(target, world_format.World(frames, objects, world.scale_source, world.sfm,
+                                                               world.extra), overwrite=True)
 
 
 # --------------------------------------------------------------------------------------

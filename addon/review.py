@@ -133,10 +133,16 @@ def _require_instance(obj, frame: int) -> dict:
 
 
 def set_pose(scene, obj, frame: int, R, t, size) -> None:
-    """Key the proxy at ``frame`` to (R, t, size) given in the camera's OpenCV frame."""
+    """Key the proxy at ``frame`` to (R, t, size) given in that frame's camera's OpenCV frame.
+
+    A fused object's static proxy is moved instead (its one world pose: every frame changes).
+    """
     cam = bio.lapose_camera(scene)
-    T = bio.camera_T_world_cv(cam)
+    T = bio.camera_T_world_cv(cam, frame)
     loc, quat, scale = bio.pose_to_world(T, R, t, size, np.asarray(obj.data[bio.EXTENT_KEY]))
+    if bio.is_world_proxy(obj):
+        obj.location, obj.rotation_quaternion, obj.scale = loc, quat, scale
+        return
     prev = bio.keyed_pose(obj, frame)[1]
     if np.dot(prev, list(quat)) < 0:
         quat.negate()
@@ -230,6 +236,14 @@ def set_track_size(scene, obj, size_m: float, dimension: str = "Y") -> float:
     s_norms = np.asarray(s_norms)
     norm = np.linalg.norm(s_norms, axis=1) if dimension == "DIAGONAL" else s_norms[:, AXES[dimension]]
     d_new = float(size_m / np.median(norm))
+    if bio.is_world_proxy(obj):
+        # One world pose: the box grows about its centre; its place in the solved scene stays.
+        ratio = d_new / float(np.median([fd["d"] for fd in data.values()]))
+        obj.scale = [v * ratio for v in obj.scale]
+        for frame in data:
+            bio.set_frame_d(obj, frame, d_new)
+            mark(scene, int(obj[bio.TRACK_KEY]), frame, corrected=True)
+        return d_new
     for frame, fd in data.items():
         R, t, size = get_pose(scene, obj, frame)
         ratio = d_new / fd["d"]
@@ -245,6 +259,9 @@ def copy_pose(scene, obj, frame: int, before: int, after: int) -> list[int]:
     Only frames where the track has an instance are changed; returns them.
     """
     data = _require_instance(obj, frame)
+    if bio.is_world_proxy(obj):
+        raise ValueError(f"track {obj[bio.TRACK_KEY]} is fused over the sequence: it already has one pose in "
+                         "every frame (move its proxy)")
     R, t, size = get_pose(scene, obj, frame)
     d = data[frame]["d"]
     changed = []
@@ -260,7 +277,8 @@ def copy_pose(scene, obj, frame: int, before: int, after: int) -> list[int]:
 def key_current(scene, obj, frame: int) -> None:
     """Key the proxy's current transform (e.g. after a gizmo edit) at ``frame`` and mark it corrected."""
     _require_instance(obj, frame)
-    bio.key_pose(obj, frame, obj.location, obj.rotation_quaternion, obj.scale)
+    if not bio.is_world_proxy(obj):   # a static proxy's transform is already its pose in every frame
+        bio.key_pose(obj, frame, obj.location, obj.rotation_quaternion, obj.scale)
     mark(scene, int(obj[bio.TRACK_KEY]), frame, corrected=True)
 
 

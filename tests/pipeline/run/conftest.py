@@ -64,3 +64,9 @@ def sequence(tmp_path) -> dict:
 def seq_factory():
     """The :func:`make_sequence` function, for tests that need other sizes or names."""
     return make_sequence
+
+
+@pytest.fixture()
+def make_seq():
+    """:func:`make_sequence` itself, for tests that need other frame counts."""
+    return make_sequence

@@ -33,7 +33,7 @@ MAX_MEDIAN_D_REL = 0.15
 def test_sample_poses_agree_with_ground_truth(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", str(SAMPLE), "--out", str(out), "--gt-masks", "--no-overlays", "--no-video", "--progress",
-                 "none", "--threads", "1"]) == 0
+                 "none", "--threads", "1", "--fuse", "off"]) == 0   # per-frame accuracy; fusion: bench_fusion.py
     capsys.readouterr()
     frames = read_poses(out / "poses.jsonl")
     assert len(frames) == len(list_frames(SAMPLE))
