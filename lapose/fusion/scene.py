@@ -12,12 +12,16 @@ reconstruction's arbitrary unit) and, per track, its per-frame scale-free estima
 4. **Static or moving**: a track whose views disagree beyond the thresholds of
    :class:`FusionConfig` (median centre residual in object sizes, median rotation residual)
    is moving and keeps its per-frame poses.
-5. **Metric scale, one for the scene** (:func:`scene_scale`): every static object says how many
+5. **Support plane** (:mod:`.plane`, when the reconstruction's points are given): the table
+   under the objects.  A static object whose y axis is within ``upright_deg`` of its normal is
+   stood upright on it, and (``size_from_contact``, off by default) its scale D becomes twice
+   its centre's height above the plane over its s_norm height.
+6. **Metric scale, one for the scene** (:func:`scene_scale`): every static object says how many
    metres one reconstruction unit is (its metric d / its D); user-given sizes outrank the
    scale net, which outranks category means; the weighted median of the best-ranked wins.
-6. **World frame** (:func:`world_alignment`): z up along the static objects' mean y axis (the
-   NOCS up; the cameras' mean up when there is no object), origin on the plane under the
-   objects, x along the first camera's right.  Metres.
+7. **World frame** (:func:`world_alignment`): z up along the support plane's normal (else the
+   static objects' mean y axis, the NOCS up; the cameras' mean up when there is no object),
+   origin on the plane under the objects, x along the first camera's right.  Metres.
 
 Every view is weighted by ``1/σ²`` (the model's own predicted uncertainty), relative to the
 track's median and clipped to [1/10, 10] so no single view dominates.
@@ -31,7 +35,9 @@ import numpy as np
 from lapose.categories import is_symmetric
 from lapose.geometry.rotation import geodesic_angle_deg
 
-from .averaging import fit_centre, robust_axis_mean, robust_rotation_mean, symmetric_rotation_mean, weighted_median
+from .averaging import (fit_centre, minimal_rotation, robust_axis_mean, robust_rotation_mean, symmetric_rotation_mean,
+                        weighted_median)
+from .plane import Plane, support_plane
 
 #: Order of the metric-scale sources, most trusted first (``scene_scale``).
 SCALE_SOURCES: tuple[str, ...] = ("track_size", "object_size", "scale_net", "category_mean")
@@ -46,13 +52,18 @@ class FusionConfig:
     residual (y axis only for symmetric categories).  Set from measurement on static
     objects (docs/benchmarks.md, "Sequence fusion").  ``min_views``: fewer registered views
     leave a track per-frame.  ``depth_weight``: weight of along-ray (depth) errors against
-    across-ray errors in the centre fit.
+    across-ray errors in the centre fit.  ``upright_deg``: objects whose fused y axis is within
+    this of the support plane's normal are stood on it (0: never); ``size_from_contact``: their
+    scale then comes from their height above the plane (off: on the bundled sample it made the
+    sizes worse than the views' depths, docs/benchmarks.md).
     """
 
     moving_centre: float = 0.15
     moving_rotation_deg: float = 60.0
     min_views: int = 3
     depth_weight: float = 0.05
+    upright_deg: float = 30.0
+    size_from_contact: bool = False
 
 
 @dataclass
@@ -92,12 +103,21 @@ class FusedTrack:
     weights: np.ndarray
     static: bool
     reason: str = ""
+    #: Stood upright on the support plane (rotation snapped, scale from the contact when asked).
+    upright: bool = False
+    #: The scale from the views' depths (step 1), kept when the contact gave ``D``.
+    D_depth: float = float("nan")
 
     def summary(self) -> dict:
         """JSON-able residual statistics (for world.json and the manifest)."""
-        return {"views": int(len(self.frames)), "static": bool(self.static), "reason": self.reason,
-                "median_centre_residual": round(float(np.median(self.centre_residual)), 5),
-                "median_rotation_residual_deg": round(float(np.median(self.rotation_residual_deg)), 4)}
+        out = {"views": int(len(self.frames)), "static": bool(self.static), "reason": self.reason,
+               "median_centre_residual": round(float(np.median(self.centre_residual)), 5),
+               "median_rotation_residual_deg": round(float(np.median(self.rotation_residual_deg)), 4),
+               "upright_on_plane": bool(self.upright)}
+        if np.isfinite(self.D_depth):
+            out["size_from"] = "plane contact"
+            out["contact_over_depth_scale"] = round(float(self.D / self.D_depth), 4)
+        return out
 
 
 def view_weights(sigma2: np.ndarray) -> np.ndarray:
@@ -182,7 +202,21 @@ def scene_scale(fused: list[FusedTrack], track_d: dict[int, tuple[float, str]]) 
     return None
 
 
-def world_alignment(T_world_cam: np.ndarray, static: list[FusedTrack], metres_per_unit: float) -> np.ndarray:
+def rest_on_plane(static: list[FusedTrack], plane: Plane, config: FusionConfig) -> None:
+    """Stand the nearly upright static objects on the support plane (in place, see the module docstring)."""
+    for t in static:
+        y = t.R_world[:, 1]
+        if config.upright_deg <= 0 or np.degrees(np.arccos(np.clip(y @ plane.normal, -1, 1))) > config.upright_deg:
+            continue
+        t.R_world = minimal_rotation(y, plane.normal) @ t.R_world
+        t.upright = True
+        height = float(plane.height(t.X))
+        if config.size_from_contact and height > 0 and np.isfinite(t.s_norm[1]) and t.s_norm[1] > 0:
+            t.D_depth, t.D = t.D, 2.0 * height / float(t.s_norm[1])
+
+
+def world_alignment(T_world_cam: np.ndarray, static: list[FusedTrack], metres_per_unit: float,
+                    plane: Plane | None = None) -> np.ndarray:
     """4×4 similarity taking reconstruction coordinates to the metric world frame (z up, metres).
 
     ``T_world_cam`` (N, 4, 4): the registered cameras in reconstruction units, first camera
@@ -191,7 +225,9 @@ def world_alignment(T_world_cam: np.ndarray, static: list[FusedTrack], metres_pe
     centroid on the plane through their lowest bottom (or at the first camera); x follows
     the first camera's right axis projected onto the ground plane.
     """
-    if static:
+    if plane is not None:
+        up = plane.normal
+    elif static:
         up, _ = robust_axis_mean(np.stack([t.R_world[:, 1] for t in static]))
     else:
         up, _ = robust_axis_mean(-T_world_cam[:, :3, 1])
@@ -205,7 +241,7 @@ def world_alignment(T_world_cam: np.ndarray, static: list[FusedTrack], metres_pe
         centres = np.stack([t.X for t in static])
         bottoms = [float(t.X @ up) - 0.5 * t.D * float(t.s_norm[1]) for t in static]
         origin = centres.mean(axis=0)
-        origin = origin - (origin @ up - min(bottoms)) * up
+        origin = origin - (origin @ up - (plane.offset if plane is not None else min(bottoms))) * up
     else:
         origin = T_world_cam[0, :3, 3]
     S = np.eye(4)
@@ -246,17 +282,28 @@ class SceneFusion:
     scale: SceneScale | None
     alignment: np.ndarray
     message: str = ""
+    plane: Plane | None = None
 
 
 def fuse_scene(cameras: dict[int, np.ndarray], views: list[TrackViews], track_d: dict[int, tuple[float, str]],
-               config: FusionConfig = FusionConfig()) -> SceneFusion:
+               config: FusionConfig = FusionConfig(), points: np.ndarray | None = None) -> SceneFusion:
     """Fuse every track, fix one metric scale and the world frame, and express everything in metres.
 
     ``cameras``: frame index → camera-to-world (4×4, reconstruction units) of the registered
-    frames.  Without any usable metric size the scene cannot be made metric: every track is
-    then left per-frame (``message`` says so) and the cameras stay in reconstruction units.
+    frames; ``points`` (N, 3): reconstruction points for the support plane (None: no plane).
+    Without any usable metric size the scene cannot be made metric: every track is then left
+    per-frame (``message`` says so) and the cameras stay in reconstruction units.
     """
     tracks = [fuse_track(v, config) for v in views if len(v.frames)]
+    static = [t for t in tracks if t.static]
+    plane = None
+    if points is not None and len(points) and static:
+        hint, _ = robust_axis_mean(np.stack([t.R_world[:, 1] for t in static]))
+        plane = support_plane(points, hint)
+        if plane is not None and np.median(plane.height(np.stack([t.X for t in static]))) <= 0:
+            plane = None   # the objects are not on it (a ceiling, a shelf above)
+        if plane is not None:
+            rest_on_plane(static, plane, config)
     scale = scene_scale(tracks, track_d)
     order = sorted(cameras)
     T_all = np.stack([cameras[f] for f in order]) if order else np.zeros((0, 4, 4))
@@ -267,8 +314,7 @@ def fuse_scene(cameras: dict[int, np.ndarray], views: list[TrackViews], track_d:
         S = world_alignment(T_all, [], 1.0) if order else np.eye(4)
         return SceneFusion({f: apply_similarity(S, cameras[f]) for f in order}, [], tracks, None, S,
                            "no metric scale: cameras in reconstruction units, no object fused")
-    static = [t for t in tracks if t.static]
-    S = world_alignment(T_all, static, scale.metres_per_unit)
+    S = world_alignment(T_all, static, scale.metres_per_unit, plane)
     objects = []
     for t in static:
         T = np.eye(4)
@@ -276,7 +322,7 @@ def fuse_scene(cameras: dict[int, np.ndarray], views: list[TrackViews], track_d:
         T[:3, 3] = t.X
         d = scale.metres_per_unit * t.D
         objects.append(WorldObjectPose(t, apply_similarity(S, T), d * t.s_norm, d))
-    return SceneFusion({f: apply_similarity(S, cameras[f]) for f in order}, objects, tracks, scale, S)
+    return SceneFusion({f: apply_similarity(S, cameras[f]) for f in order}, objects, tracks, scale, S, plane=plane)
 
 
 def camera_motion(T_world_cam: np.ndarray, scene_depth: float) -> float:

@@ -64,9 +64,14 @@ class FusionOutcome:
                 + "".join(f"\n  fusion note: {m}" for m in r.get("messages", [])))
 
 
+#: Version of the cached SfM result (``cache/sfm/sfm.json``); a new one redoes older caches.
+SFM_CACHE_VERSION = 2
+
+
 def sfm_key(frame_labels: list[str], K: np.ndarray, config: SfmConfig) -> str:
     """The key of a finished SfM: same frames, same K, same settings → reusable."""
-    return config_hash({"frames": frame_labels, "K": np.round(K, 9).tolist(), "sfm": asdict(config)})
+    return config_hash({"frames": frame_labels, "K": np.round(K, 9).tolist(), "sfm": asdict(config),
+                        "version": SFM_CACHE_VERSION})
 
 
 def decide(mode: str, n_frames: int) -> tuple[bool, str]:
@@ -122,7 +127,7 @@ def fuse(mode: str, sfm: SfmResult | None, sfm_reused: bool, skip_reason: str,
                                 np.stack([o.s_norm for o in obs]), np.array([o.d_frame for o in obs]),
                                 np.array([o.sigma2 for o in obs])))
     start = time.perf_counter()
-    scene = fuse_scene(sfm.cameras, views, track_scales, config)
+    scene = fuse_scene(sfm.cameras, views, track_scales, config, sfm.points)
     report["used"] = True
     report["scale_source"] = scene.scale.source if scene.scale else "none"
     if scene.scale is not None:
@@ -130,6 +135,8 @@ def fuse(mode: str, sfm: SfmResult | None, sfm_reused: bool, skip_reason: str,
         report["scale_spread"] = round(scene.scale.spread, 4)
     if scene.message:
         report["messages"].append(scene.message)
+    report["support_plane"] = None if scene.plane is None else {
+        "inlier_share": round(scene.plane.share, 4), "points": scene.plane.inliers}
     report["objects"] = [o.track.track_id for o in scene.objects]
     report["per_frame_tracks"] = {str(t.track_id): t.reason for t in scene.tracks if not t.static}
     report["tracks"] = {str(t.track_id): t.summary() for t in scene.tracks}

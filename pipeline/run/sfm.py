@@ -34,6 +34,8 @@ from lapose.fusion import camera_motion
 
 #: Result file under the work folder; its ``key`` must match for a resume to reuse it.
 RESULT_NAME = "sfm.json"
+#: 3D points kept for the support-plane fit of the fusion.
+MAX_POINTS = 4000
 
 
 @dataclass(frozen=True)
@@ -69,17 +71,20 @@ class SfmResult:
     stats: dict = field(default_factory=dict)
     messages: list[str] = field(default_factory=list)
     key: str = ""
+    #: A random subset (at most :data:`MAX_POINTS`) of the reconstruction's 3D points, (N, 3), same unit.
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def to_json(self) -> dict:
         return {"ok": self.ok, "key": self.key, "cameras": {str(k): v.tolist() for k, v in sorted(self.cameras.items())},
                 "frame_status": {str(k): v for k, v in sorted(self.frame_status.items())}, "stats": self.stats,
-                "messages": self.messages}
+                "messages": self.messages, "points": np.round(self.points, 6).tolist()}
 
     @classmethod
     def from_json(cls, data: dict) -> "SfmResult":
         return cls(bool(data["ok"]), {int(k): np.asarray(v, dtype=np.float64) for k, v in data["cameras"].items()},
                    {int(k): str(v) for k, v in data["frame_status"].items()}, dict(data["stats"]),
-                   list(data["messages"]), str(data.get("key", "")))
+                   list(data["messages"]), str(data.get("key", "")),
+                   np.asarray(data.get("points", []), dtype=np.float64).reshape(-1, 3))
 
 
 def load_cached(work_dir: Path, key: str) -> SfmResult | None:
@@ -248,6 +253,9 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
         result.ok = True
     if not result.ok:
         result.cameras = {}
+    elif len(points):
+        keep = np.random.default_rng(config.seed).permutation(len(points))[:MAX_POINTS]
+        result.points = points[np.sort(keep)]
     return _finish(result, repeats, work, start)
 
 

@@ -142,3 +142,39 @@ def test_world_alignment_without_objects_uses_the_cameras_up():
     # cameras are upright in the input: their up (−y) maps to +z, roughly
     up = (S[:3, :3] @ -T[:, :3, 1].T).T
     assert np.all(up[:, 2] > 0.8)
+
+
+def _table_points(n=1500, seed=8, tilt_deg=0.0):
+    """Points of a z = 0 table (tilted about x by ``tilt_deg``) plus 30 % clutter above it."""
+    rng = np.random.default_rng(seed)
+    table = np.c_[rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n), rng.normal(0, 0.0005, n)]
+    clutter = np.c_[rng.uniform(-0.3, 0.3, n // 3), rng.uniform(-0.3, 0.3, n // 3), rng.uniform(0.01, 0.3, n // 3)]
+    return np.r_[table, clutter] @ rot_x(tilt_deg).T
+
+
+def test_support_plane_is_found_among_clutter():
+    from lapose.fusion import support_plane
+
+    plane = support_plane(_table_points(tilt_deg=12.0), np.array([0.0, 0.0, 1.0]))
+    normal = rot_x(12.0) @ [0, 0, 1]
+    assert np.degrees(np.arccos(plane.normal @ normal)) < 0.5 and abs(plane.offset) < 2e-3
+    assert 0.7 < plane.share < 0.8
+    # a plane far from the hint is not taken as the support
+    assert support_plane(_table_points(tilt_deg=60.0), np.array([0.0, 0.0, 1.0])) is None
+
+
+def test_objects_stand_on_the_table_and_take_their_size_from_it():
+    v = _views(seed=9, rot_noise_deg=8.0, depth_noise=0.15)
+    v.t_norm = v.t_norm * 1.15   # the model's depths biased by 15 %: the contact does not care
+    cameras = {int(f): T for f, T in zip(v.frames, v.T_world_cam)}
+    # the object (y up, half height 0.5·D·s_y) rests on a table through z = X_z − 0.5·D·s_y
+    floor = X_TRUE[2] - 0.5 * D_TRUE * 0.5
+    points = _table_points() + [0, 0, floor]
+    plain = fuse_scene(cameras, [v], {1: (D_TRUE, "scale_net")}, FusionConfig(upright_deg=0, size_from_contact=False))
+    scene = fuse_scene(cameras, [v], {1: (D_TRUE, "scale_net")}, FusionConfig(size_from_contact=True), points=points)
+    track = scene.tracks[0]
+    assert scene.plane is not None and track.upright
+    assert abs(track.D / D_TRUE - 1) < 0.08 and abs(plain.tracks[0].D / D_TRUE - 1) > 0.1
+    tilt = np.degrees(np.arccos(np.clip(track.R_world[:, 1] @ [0, 0, 1], -1, 1)))
+    assert tilt < 0.5 < y_axis_angle_deg(plain.tracks[0].R_world, R_TRUE)
+    assert scene.objects[0].T_world_obj[2, 3] - 0.5 * scene.objects[0].size[1] == pytest.approx(0.0, abs=1e-3)
