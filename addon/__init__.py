@@ -107,7 +107,9 @@ class IMPORT_SCENE_OT_lapose_poses(bpy.types.Operator, ImportHelper):
         if self.auto_key:
             context.scene.tool_settings.use_keyframe_insert_auto = True
         self.report({"INFO"}, "LaPose: {frames} frames, {tracks} tracks ({created} new, {updated} updated, "
-                              "{removed} removed)".format(**summary))
+                              "{removed} removed)".format(**summary)
+                    + (f"; world.json: solved camera path, {summary['world_objects']} fused object(s)"
+                       if summary["world_objects"] else ""))
         return {"FINISHED"}
 
 

@@ -377,11 +377,12 @@ def set_frame_d(obj: bpy.types.Object, frame: int, d: float) -> None:
 
 
 def current_pose(obj: bpy.types.Object, cam_obj: bpy.types.Object, frame: int):
-    """(R, t, size) of a proxy at ``frame`` in that frame's camera's OpenCV frame (metres)."""
-    if is_world_proxy(obj):
-        loc, quat, scale = np.array(obj.location), np.array(obj.rotation_quaternion), np.array(obj.scale)
-    else:
-        loc, quat, scale = keyed_pose(obj, frame)
+    """(R, t, size) of a proxy at ``frame`` in that frame's camera's OpenCV frame (metres).
+
+    A fused object's static proxy has no keys (its transform holds in every frame) unless
+    auto-keying added some; either way its pose at ``frame`` is what the viewport shows there.
+    """
+    loc, quat, scale = keyed_pose(obj, frame)
     return world_to_pose(camera_T_world_cv(cam_obj, frame), loc, quat, scale, obj.data[EXTENT_KEY])
 
 

@@ -3,7 +3,8 @@
 The staging folder ``OUT/lapose_studio/`` gets the manifest (``blender_manifest.toml``), the
 add-on code (``addon/``) and, under ``_lapose/``, copies of the numpy-only modules the add-on
 imports relatively (``lapose/geometry``, ``lapose/categories.py``, ``lapose/blender``, ``lapose/formats/{poses.py,
-poses_schema.json, png.py, nocs_dataset.py, atomic.py}``): one source of truth, copied at build time.
+poses_schema.json, world.py, world_schema.json, schema_check.py, png.py, nocs_dataset.py, atomic.py}``): one
+source of truth, copied at build time.
 The category proxy meshes are taken from the data generator's shape library
 (``pipeline.synth.shapes``) when it is importable and stored as ``proxy_meshes.npz``.
 Then Blender's ``extension build`` and ``extension validate`` run from the installed ``bpy``

@@ -77,7 +77,7 @@ class SfmResult:
     def to_json(self) -> dict:
         return {"ok": self.ok, "key": self.key, "cameras": {str(k): v.tolist() for k, v in sorted(self.cameras.items())},
                 "frame_status": {str(k): v for k, v in sorted(self.frame_status.items())}, "stats": self.stats,
-                "messages": self.messages, "points": np.round(self.points, 6).tolist()}
+                "messages": self.messages, "points": self.points.tolist()}
 
     @classmethod
     def from_json(cls, data: dict) -> "SfmResult":
@@ -97,18 +97,10 @@ def load_cached(work_dir: Path, key: str) -> SfmResult | None:
     return result if result.key == key else None
 
 
-def _distinct_frames(images: list[tuple[int, np.ndarray]]) -> tuple[list[int], dict[int, int]]:
-    """Indices of frames that differ from the previous distinct one, and {repeat: original}."""
-    kept, repeats = [], {}
-    previous, previous_index = None, None
-    for index, rgb in images:
-        small = rgb[::8, ::8].astype(np.float32)
-        if previous is not None and small.shape == previous.shape and float(np.abs(small - previous).mean()) < 0.5:
-            repeats[index] = previous_index
-            continue
-        kept.append(index)
-        previous, previous_index = small, index
-    return kept, repeats
+def _is_repeat(small: np.ndarray, previous: np.ndarray | None) -> bool:
+    """True when a frame (subsampled, float) is the same picture as the previous distinct one
+    (mean absolute difference below half a grey level: a repeated or held video frame)."""
+    return previous is not None and small.shape == previous.shape and float(np.abs(small - previous).mean()) < 0.5
 
 
 def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.ndarray, work_dir: str | os.PathLike,
@@ -129,20 +121,22 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
     image_dir = work / "images"
     image_dir.mkdir(parents=True)
     result = SfmResult(ok=False, key=key)
-    decoded = []
-    for index, read in frames:
+    kept, repeats, names = [], {}, {}
+    previous, previous_index = None, None
+    for index, read in frames:   # one frame in memory at a time (long videos)
         try:
-            decoded.append((index, read()))
+            rgb = read()
         except Exception as exc:  # noqa: BLE001 - an unreadable frame just has no camera
             result.frame_status[index] = f"not decoded ({str(exc)[:120]})"
-    kept, repeats = _distinct_frames(decoded)
-    names = {}
-    for index, rgb in decoded:
-        if index in kept:
-            names[index] = f"{index:06d}.png"
-            cv2.imwrite(str(image_dir / names[index]), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                        [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    del decoded
+            continue
+        small = rgb[::8, ::8].astype(np.float32)
+        if _is_repeat(small, previous):
+            repeats[index] = previous_index
+            continue
+        kept.append(index)
+        previous, previous_index = small, index
+        names[index] = f"{index:06d}.png"
+        cv2.imwrite(str(image_dir / names[index]), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     result.stats = {"frames": len(frames), "distinct_frames": len(kept), "registered": 0}
     if repeats:
         result.messages.append(f"{len(repeats)} frame(s) repeat the frame before them; they take its camera")
@@ -255,7 +249,7 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
         result.cameras = {}
     elif len(points):
         keep = np.random.default_rng(config.seed).permutation(len(points))[:MAX_POINTS]
-        result.points = points[np.sort(keep)]
+        result.points = np.round(points[np.sort(keep)], 6)   # as cached: a resumed run fuses the same numbers
     return _finish(result, repeats, work, start)
 
 
