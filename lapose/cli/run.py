@@ -43,6 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--workers", type=int, default=0, help="data loader worker processes")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--init", help="continue from this detector checkpoint")
+    t.add_argument("--augment", choices=("domain", "none"), default="domain",
+                   help="domain: scale/crop jitter, photo backgrounds, colour, hue, grayscale, blur, noise, JPEG "
+                        "(default); none: horizontal flips only")
     t.set_defaults(func=train_detector_command)
 
     e = subparsers.add_parser(
@@ -240,7 +243,8 @@ def train_detector_command(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       image_size=args.image_size, val_fraction=args.val_fraction, max_minutes=args.max_minutes,
-                      seed=args.seed, device=args.device, workers=args.workers, init=args.init)
+                      seed=args.seed, device=args.device, workers=args.workers, init=args.init,
+                      augment=args.augment)
     report = train_detector(cfg)
     print(report.text())
     return 0

@@ -55,12 +55,18 @@ def load_targets(prefix: str) -> tuple[np.ndarray, list[tuple[int, np.ndarray]]]
 
 
 class DetectionDataset:
-    """torch-style dataset: ``(image (3, H, W) float in [0, 1], target dict)`` with random horizontal flips."""
+    """torch-style dataset: ``(image (3, H, W) float in [0, 1], target dict)``.
 
-    def __init__(self, prefixes: list[str], train: bool = True, seed: int = 0) -> None:
+    Training samples get random horizontal flips and, with ``augment`` (a
+    :class:`.augment.DetectorAugConfig`), the domain-randomised augmentation of :mod:`.augment`.
+    """
+
+    def __init__(self, prefixes: list[str], train: bool = True, seed: int = 0, augment=None) -> None:
         self.prefixes = list(prefixes)
         self.train = train
         self.rng = np.random.default_rng(seed)
+        self.augment = augment if train else None
+        self._photos: list[str] | None = None
 
     def __len__(self) -> int:
         return len(self.prefixes)
@@ -68,8 +74,19 @@ class DetectionDataset:
     def __getitem__(self, index: int):
         import torch
 
-        rgb, instances = load_targets(self.prefixes[index])
-        masks = np.array([m for _, m in instances], dtype=np.uint8).reshape(-1, *rgb.shape[:2])
+        prefix = self.prefixes[index]
+        rgb, instances = load_targets(prefix)
+        masks = np.array([m for _, m in instances], dtype=bool).reshape(-1, *rgb.shape[:2])
+        labels = [c for c, _ in instances]
+        if self.augment is not None:
+            from .augment import augment_sample
+
+            if self._photos is None:
+                from pipeline.synth.appearance import photo_library
+
+                self._photos = sorted(photo_library().values())
+            background = nd.read_mask(prefix + "_mask.png") == nd.BACKGROUND_ID
+            rgb, masks, labels = augment_sample(rgb, masks, labels, background, self.rng, self.augment, self._photos)
         if self.train and self.rng.random() < 0.5:
             rgb, masks = rgb[:, ::-1], masks[:, :, ::-1]
         boxes = []
@@ -78,8 +95,8 @@ class DetectionDataset:
             boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
         image = torch.as_tensor(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
         target = {"boxes": torch.as_tensor(np.array(boxes, np.float32).reshape(-1, 4)),
-                  "labels": torch.as_tensor([c for c, _ in instances], dtype=torch.int64),
-                  "masks": torch.as_tensor(np.ascontiguousarray(masks))}
+                  "labels": torch.as_tensor(labels, dtype=torch.int64),
+                  "masks": torch.as_tensor(np.ascontiguousarray(masks.astype(np.uint8)))}
         return image, target
 
 

@@ -38,6 +38,8 @@ class TrainConfig:
     workers: int = 0
     model: DetectorConfig = field(default_factory=DetectorConfig)
     init: str | None = None  # start from this detector checkpoint (its architecture wins over ``model``)
+    #: 'domain': domain-randomised augmentation (:mod:`.augment`); 'none': horizontal flips only.
+    augment: str = "domain"
 
 
 @dataclass
@@ -57,6 +59,15 @@ class TrainReport:
         return "\n".join(lines)
 
 
+def _seed_worker(_worker_id: int) -> None:
+    """Each DataLoader worker (and epoch) draws its own flips and augmentations (torch seeds it afresh)."""
+    import numpy as np
+    import torch
+
+    info = torch.utils.data.get_worker_info()
+    info.dataset.rng = np.random.default_rng(torch.initial_seed() % 2 ** 32)
+
+
 def train_detector(cfg: TrainConfig) -> TrainReport:
     """Train, evaluate on the held-out images, write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``."""
     import torch
@@ -66,6 +77,8 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
 
     if cfg.epochs < 1 or cfg.batch_size < 1 or not 0.0 <= cfg.val_fraction < 1.0:
         raise ValueError("--epochs and --batch-size must be >= 1 and --val-fraction in [0, 1)")
+    if cfg.augment not in ("domain", "none"):
+        raise ValueError(f"--augment must be 'domain' or 'none', got {cfg.augment!r}")
     prefixes = find_prefixes(cfg.data)
     train, val = split_prefixes(prefixes, cfg.val_fraction, cfg.seed)
     out = Path(cfg.out)
@@ -81,8 +94,12 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
         model.transform.min_size = (cfg.image_size,)
     else:
         model = build_maskrcnn(model_cfg).to(cfg.device)
-    loader = DataLoader(DetectionDataset(train, train=True, seed=cfg.seed), batch_size=cfg.batch_size, shuffle=True,
-                        collate_fn=collate, num_workers=cfg.workers,
+    from .augment import DetectorAugConfig
+
+    augment = DetectorAugConfig() if cfg.augment == "domain" else None
+    loader = DataLoader(DetectionDataset(train, train=True, seed=cfg.seed, augment=augment),
+                        batch_size=cfg.batch_size, shuffle=True,
+                        collate_fn=collate, num_workers=cfg.workers, worker_init_fn=_seed_worker,
                         generator=torch.Generator().manual_seed(cfg.seed))
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
@@ -136,7 +153,7 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     metrics = evaluate_detector(detector, val) if val else {}
     extra = {"train_images": len(train), "val_images": len(val), "steps": step, "seconds": seconds,
              "data": str(Path(cfg.data).resolve()), "seed": cfg.seed, "init": cfg.init, "lr": cfg.lr,
-             "epochs": cfg.epochs, "batch_size": cfg.batch_size, "image_size": cfg.image_size}
+             "epochs": cfg.epochs, "batch_size": cfg.batch_size, "image_size": cfg.image_size, "augment": cfg.augment}
     save_detector_checkpoint(ckpt, model, model_cfg, metrics, extra)
     atomic_write_json(out / "eval.json", {"metrics": metrics, **extra})
     from lapose.formats.atomic import atomic_write_bytes
