@@ -172,3 +172,28 @@ def test_fusion_on_the_sample_gives_one_world_pose_per_object(tmp_path, caplog):
     off = run_pipeline(RunConfig(**{**cfg.__dict__, "resume": True, "fuse": "off"}), estimator=NoisyTruth(seq))
     assert not off.fusion["used"] and not (out / "world.json").exists()
     assert all(i.source == "model" for f in read_poses(out / "poses.jsonl") for i in f.instances)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SAMPLE.is_dir(), reason="bundled sample missing")
+def test_video_frames_are_decoded_for_the_sfm(tmp_path):
+    from pipeline.run.inputs import FrameReader, list_frames
+    from pipeline.run.sfm import solve_camera_path
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (640, 480))
+    for k in SUBSET:
+        frame = cv2.imread(str(SAMPLE / "frames" / f"{k:06d}.jpg"))
+        writer.write(frame)
+        if k == 9:
+            writer.write(frame)   # a stutter: the same picture twice
+    writer.release()
+    refs = list_frames(str(video))
+    assert len(refs) == len(SUBSET) + 1
+    K = np.asarray(json.loads((SAMPLE / "camera.json").read_text())["K"])
+    with FrameReader() as reader:
+        result = solve_camera_path([(r.index, (lambda r=r: reader.read(r))) for r in refs], K, tmp_path / "sfm")
+    assert result.ok and result.stats["distinct_frames"] == len(SUBSET)
+    assert result.frame_status[4] == "repeat of frame 3" and np.allclose(result.cameras[4], result.cameras[3])
+    assert len(result.cameras) == len(refs)
+    assert not (tmp_path / "sfm" / "images").exists()   # COLMAP's inputs are not kept
