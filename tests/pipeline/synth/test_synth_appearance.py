@@ -174,3 +174,27 @@ def test_a_varied_sequence_has_the_scene_and_camera_path_of_the_plain_one():
         np.testing.assert_array_equal(Ta, Tb)
     assert [o.model_name for o in spec_a.objects] == [o.model_name for o in spec_b.objects]
     assert spec_a.camera_effects is None and spec_b.camera_effects is not None
+
+
+@pytest.mark.blender
+@pytest.mark.skipif(not HAS_BPY, reason="bpy is not installed")
+def test_varied_sequence_renders_with_the_labels_of_a_still_camera(tmp_path):
+    import json as json_module
+
+    from pipeline.synth.render import RenderConfig
+    from pipeline.synth.sequence import SequenceConfig, render_sequence
+
+    out = tmp_path / "seq"
+    config = SequenceConfig(out=str(out), frames=2, seed=4, objects=2, workers=1, threads_per_worker=1, sweep_deg=0.0,
+                            path="orbit", render=RenderConfig(samples=1, denoise=False, min_label_pixels=16),
+                            scene=SceneConfig(intrinsics=SMALL_CAMERA, max_distractors=0, appearance="varied"),
+                            progress=False)
+    assert render_sequence(config)["frames_completed"] == 2
+    settings = json_module.loads((out / ".progress" / "sequence.config.json").read_text())
+    assert settings["appearance"] == "varied" and "forest.exr" in settings["appearance_sources"]["hdris"]
+    # A still camera (orbit, no sweep): the same labels in both frames; the colour frames differ by noise
+    # (Cycles' per-frame seed and the camera effects' per-frame noise, see apply_camera_effects' seed_offset).
+    a, b = (cv2.imread(str(out / "frames" / f"00000{i}.png")).astype(int) for i in (0, 1))
+    for kind in ("mask", "coord", "depth"):
+        assert (out / "nocs" / f"000000_{kind}.png").read_bytes() == (out / "nocs" / f"000001_{kind}.png").read_bytes()
+    assert a.shape == (SMALL_CAMERA.height, SMALL_CAMERA.width, 3) and np.abs(a - b).mean() > 0
