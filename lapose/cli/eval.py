@@ -22,6 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frame-size", default=None, help="resample frames to WIDTHxHEIGHT (as in training)")
     p.add_argument("--limit", type=int, default=None, help="only the first N images")
     p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="network precision: fp32, or bf16 autocast (pose decoding stays fp32)")
     p.add_argument("--device", default="auto", help="auto (a visible GPU, else CPU), cpu or cuda[:N]")
     p.add_argument("--no-baseline", action="store_true", help="skip the PnP-RANSAC baseline")
     p.add_argument("--visualise", type=int, default=4, help="objects in the μ/σ² figures (0: none)")
@@ -44,7 +46,7 @@ def run(args) -> int:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
     config = EvalConfig(ckpt=args.ckpt, data=args.data, out=args.out, split=args.split, scale_ckpt=args.scale_ckpt,
                         detections=args.detections, frame_size=parse_frame_size(args.frame_size), device=args.device,
-                        batch_size=args.batch_size, limit=args.limit, baseline=not args.no_baseline,
+                        batch_size=args.batch_size, precision=args.precision, limit=args.limit, baseline=not args.no_baseline,
                         visualise=args.visualise, progress=not args.no_progress)
     summary = evaluate_model(config)
     if not args.quiet:

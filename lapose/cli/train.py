@@ -63,6 +63,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="re-read the list files every epoch (train while the generator is still adding images)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="forward-pass precision: bf16 autocast (losses and pose decoding stay fp32) or fp32")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -101,7 +103,7 @@ def _config(args):
                        workers=args.workers, seed=args.seed, device=args.device, init=args.init, resume=args.resume,
                        dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
                        augment=not args.no_augment, dzi=not args.no_dzi, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
-                       progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
+                       precision=args.precision, progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
                        time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min)
 
 

@@ -429,19 +429,23 @@ class NocsInstanceDataset:
         """Change the augmentation stream (DataLoader workers copy the dataset at each new iterator)."""
         self.epoch = int(epoch)
 
-    def rng(self, index: int) -> np.random.Generator:
-        return np.random.default_rng([self.seed, self.epoch, int(index)])
+    def rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch if epoch is None else int(epoch), int(index)])
 
-    def sample(self, index: int) -> dict:
+    def sample(self, index: int, epoch: int | None = None) -> dict:
+        """Sample ``index`` of ``epoch`` (default: the epoch of :meth:`set_epoch`)."""
         ref = self.refs[index]
         source = self.sources[ref.source]
         frame = load_frame(source, ref.image)
-        rng = self.rng(index) if (self.config.train or self.config.augment) else None
+        rng = self.rng(index, epoch) if (self.config.train or self.config.augment) else None
         out = make_sample(frame, ref.row, self.config, rng, source, source.handle_visible(ref.image, ref.row))
         out["index"] = np.int64(index)
         return out
 
-    def __getitem__(self, index: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """Sample of a global index, or of an ``(epoch, index)`` pair (:class:`EpochTaggedSampler`:
+        the epoch then travels with the index, so persistent DataLoader workers need no re-spawn)."""
+        epoch, index = (int(key[0]), int(key[1])) if isinstance(key, tuple) else (None, int(key))
         ref = self.refs[index]
         start, count = int(self.offsets[ref.source]), self.source_lengths[ref.source]
         local = index - start
@@ -449,11 +453,29 @@ class NocsInstanceDataset:
         for attempt in range(min(count, 16)):
             candidate = start + (local + attempt) % count
             try:
-                return self.sample(candidate)
+                return self.sample(candidate, epoch)
             except (SampleError, FileNotFoundError, nd.NocsFormatError) as exc:
                 last_error = exc
                 logger.debug("sample %d skipped: %s", candidate, exc)
         raise SampleError(f"no usable sample near index {index}: {last_error}")
+
+
+class EpochTaggedSampler:
+    """Yields ``(epoch, index)`` pairs of ``base`` (a :class:`MixedSampler`) at its current epoch.
+
+    The DataLoader calls ``iter`` in the main process at every epoch, so worker processes kept
+    alive across epochs still build each epoch's own augmentation (the dataset's rng takes the
+    epoch from the key, not from the worker's stale copy of :meth:`NocsInstanceDataset.set_epoch`)."""
+
+    def __init__(self, base: "MixedSampler") -> None:
+        self.base = base
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch = self.base.epoch
+        return iter([(epoch, int(i)) for i in self.base.indices()])
+
+    def __len__(self) -> int:
+        return len(self.base)
 
 
 class MixedSampler:

@@ -42,6 +42,8 @@ class EvalConfig:
     frame_size: tuple[int, int] | None = None
     device: str = "auto"
     batch_size: int = 16
+    #: Network precision: ``fp32`` or ``bf16`` autocast (decoding stays fp32).
+    precision: str = "fp32"
     limit: int | None = None
     baseline: bool = True
     visualise: int = 4
@@ -106,33 +108,12 @@ def detections_by_image(records: list[dict], prefixes: list[str], root: str) -> 
 # ------------------------------------------------------------------------------------------
 # Model outputs → poses
 # ------------------------------------------------------------------------------------------
-def _forward(model, scale_net, batch: dict, device) -> dict:
-    import torch
+def _forward(model, scale_net, batch: dict, device, precision: str = "fp32") -> dict:
+    """:func:`lapose.model.inference.forward_poses` of a collated batch, as float64 numpy arrays."""
+    from lapose.model.inference import forward_poses
 
-    from lapose.categories import mean_diagonal
-    from lapose.model.decoding import decode_pose, normalise_size
-    from lapose.model.scale_net import MIN_DIAGONAL_M
-
-    cfg = model.config
-    b = {k: v.to(device) for k, v in batch.items()}
-    out = model(rgb_conv=b.get("rgb_conv"), rgb_dino=b.get("rgb_dino"), coord2d=b["coord2d"], mask=b["mask"],
-                cat_index=b["cat_index"])
-    R, t_dec = decode_pose(out["rot6d"], out["delta_t"], b["crop_center"], b["crop_size"], b["box_wh"], b["K"],
-                           cfg.out_res)
-    if cfg.scale_agnostic:
-        s_norm = normalise_size(out["size"])
-        if scale_net is not None:
-            d = scale_net(b["scale_crop"], b["scale_full"], b["cat_index"], b["box_wh"]).clamp_min(MIN_DIAGONAL_M)
-        else:
-            d = torch.as_tensor([mean_diagonal(int(c) + 1) for c in b["cat_index"].tolist()], device=device)
-        t_norm = t_dec
-    else:
-        d = out["size"].norm(dim=1)
-        t_norm, s_norm = t_dec / d[:, None], out["size"] / d[:, None]
-    res = {"R": R, "t_norm": t_norm, "s_norm": s_norm, "d": d}
-    for key in ("mu_conv", "mu_dino", "log_var_conv", "log_var_dino"):
-        if key in out:
-            res[key] = out[key]
+    inputs = {k: v.to(device) for k, v in batch.items()}
+    res = forward_poses(model, scale_net, inputs, precision, keep_maps=True)
     return {k: v.detach().double().cpu().numpy() for k, v in res.items()}
 
 
@@ -218,9 +199,9 @@ def evaluate_model(config: EvalConfig) -> dict:
     from lapose.evaluation.curves import plot_ap_curves
     from lapose.formats.nocs_results import make_record, write_results
     from lapose.model.checkpoint import load_checkpoint, load_scale_checkpoint
-    from lapose.training.trainer import resolve_training_device
+    from lapose.device import resolve_device
 
-    device = resolve_training_device(config.device)
+    device = resolve_device(config.device)
     loaded = load_checkpoint(config.ckpt, device=device)
     model = loaded.model.eval()
     scale_net = (load_scale_checkpoint(config.scale_ckpt, device=device) if config.scale_ckpt
@@ -255,7 +236,7 @@ def evaluate_model(config: EvalConfig) -> dict:
         if dets is None:
             samples = [make_sample(frame, row, sample_cfg, None, source, bool(hv))
                        for row, hv in zip(test.rows, test.handle_visibility)]
-            scores = np.ones(len(samples))
+            scores = None          # ground-truth masks: the pose's own confidence ranks it (below)
             det_boxes = test.bboxes
         else:
             rec = dets.get(test.image)
@@ -274,7 +255,7 @@ def evaluate_model(config: EvalConfig) -> dict:
                 samples = [detection_sample(rgb, frame.intrinsics.K, det_boxes[j], masks[..., j],
                                             int(rec["pred_class_ids"][j]), sample_cfg)
                            for j in range(len(det_boxes))]
-        pred = {"R": [], "t_norm": [], "s_norm": [], "d": []}
+        pred = {"R": [], "t_norm": [], "s_norm": [], "d": [], "confidence": []}
         maps: dict[str, list] = {}
         for i in range(0, len(samples), config.batch_size):
             chunk = samples[i:i + config.batch_size]
@@ -283,7 +264,7 @@ def evaluate_model(config: EvalConfig) -> dict:
             batch = collate([{k: s[k] for k in keys} for s in chunk])
             tick = time.perf_counter()
             with torch.no_grad():
-                res = _forward(model, scale_net, batch, device)
+                res = _forward(model, scale_net, batch, device, config.precision)
             model_seconds += time.perf_counter() - tick
             for k in pred:
                 pred[k].extend(res[k])
@@ -292,6 +273,8 @@ def evaluate_model(config: EvalConfig) -> dict:
                     maps.setdefault(k, []).extend(res[k])
         n = len(samples)
         n_objects += n
+        if scores is None:
+            scores = np.asarray(pred["confidence"], np.float64).reshape(-1)
         class_ids = np.asarray([int(s["class_id"]) for s in samples], np.int64)
         rts = np.asarray([_rt(pred["R"][j], pred["t_norm"][j] * pred["d"][j], pred["d"][j]) for j in range(n)])
         common = dict(gt_class_ids=test.class_ids, gt_RTs=test.gt_RTs, gt_scales=test.gt_scales,

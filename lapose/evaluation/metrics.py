@@ -26,7 +26,7 @@ from typing import Any, Iterable, Literal, Mapping
 import numpy as np
 
 from lapose.categories import CATEGORIES, NUM_CATEGORIES, Y_SYMMETRIC
-from lapose.evaluation.ap import voc_ap
+from lapose.evaluation.ap import descending_score_order, voc_ap
 from lapose.evaluation.errors import normalise_rt, rotation_error_deg, translation_error
 from lapose.evaluation.iou import SYMMETRY_STEPS, IouMethod, pose_iou_3d
 from lapose.evaluation.matching import greedy_iou_match, greedy_pose_match
@@ -180,6 +180,19 @@ def _padded(index_lists: np.ndarray, starts: np.ndarray, counts: np.ndarray, wid
     return index_lists[positions] if len(index_lists) else np.zeros_like(positions), valid
 
 
+def _rank_within_groups(grouped: np.ndarray, group_key: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """``grouped`` (indices sorted by group, input order within) with every group's run re-ordered
+    by :func:`descending_score_order` of its scores."""
+    out = grouped.copy()
+    keys = group_key[grouped]
+    bounds = np.flatnonzero(np.diff(keys)) + 1
+    for run in np.split(np.arange(len(grouped)), bounds):
+        if len(run) > 1:
+            members = grouped[run]
+            out[run] = members[descending_score_order(scores[members])]
+    return out
+
+
 def compute_pass_aps(flat: FlatResults, iou_thresholds, pose_pairs, config: MetricsConfig = LAPOSE) -> PassAPs:
     """APs of every class at each IoU threshold and each (degrees, shift) pair, in one sweep.
 
@@ -196,8 +209,10 @@ def compute_pass_aps(flat: FlatResults, iou_thresholds, pose_pairs, config: Metr
     T, P = len(thresholds), len(pairs)
     n_gt_all, n_pred_all = len(flat.gt_cls), len(flat.pred_cls)
 
-    # Predictions ordered by (image, class, descending score, input order): groups are contiguous.
-    pred_order = np.lexsort((np.arange(n_pred_all), -flat.pred_score, flat.pred_cls, flat.pred_img))
+    # Predictions grouped by (image, class) in input order, then each group ranked as the public
+    # code ranks it (np.argsort(scores)[::-1] of the group's scores), so ties match it exactly.
+    pred_order = _rank_within_groups(np.lexsort((np.arange(n_pred_all), flat.pred_cls, flat.pred_img)),
+                                     flat.pred_img * (NUM_CATEGORIES + 1) + flat.pred_cls, flat.pred_score)
     gt_order = np.lexsort((np.arange(n_gt_all), flat.gt_cls, flat.gt_img))
     pred_key = (flat.pred_img * (NUM_CATEGORIES + 1) + flat.pred_cls)[pred_order]
     gt_key = (flat.gt_img * (NUM_CATEGORIES + 1) + flat.gt_cls)[gt_order]

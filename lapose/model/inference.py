@@ -21,6 +21,7 @@ import torch
 
 from lapose import __version__
 from lapose.categories import category, mean_diagonal
+from lapose.device import resolve_device
 from lapose.data.crop import inference_crop, instance_inputs, normalise_rgb
 from lapose.geometry import Intrinsics
 
@@ -28,10 +29,14 @@ from .checkpoint import load_checkpoint, load_scale_checkpoint, save_checkpoint,
 from .config import ModelConfig
 from .decoding import decode_pose, normalise_size
 from .network import LaPoseNet, build_model
+from .precision import check_precision, forward_context, outputs_to_fp32
 from .scale_net import MIN_DIAGONAL_M, ScaleNet
 
 __all__ = ["Detection", "PoseResult", "PoseEstimator", "build_model", "save_checkpoint",
-           "write_random_checkpoint", "resolve_device"]
+           "write_random_checkpoint", "resolve_device", "forward_poses", "pose_confidence"]
+
+#: σ̄ (NOCS units, i.e. fractions of the box diagonal) at which :func:`pose_confidence` is ½.
+CONFIDENCE_SIGMA = 0.05
 
 logger = logging.getLogger("lapose.model")
 
@@ -65,17 +70,75 @@ class PoseResult:
     s_norm: np.ndarray
     d: float
     uncertainty: dict[str, float] = field(default_factory=dict)
+    #: :func:`pose_confidence` of ``uncertainty`` in (0, 1]; 1.0 when the model has no variance head.
+    confidence: float = 1.0
 
 
-def resolve_device(device: str | torch.device) -> torch.device:
-    """``torch.device`` of ``device``; ``ValueError`` if CUDA is asked for but none is visible."""
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {str(device)!r} requested but no CUDA GPU is visible to torch "
-                         "(use --device cpu)")
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {str(device)!r}")
-    return dev
+def pose_confidence(mean_variances: torch.Tensor) -> torch.Tensor:
+    """Confidence in (0, 1] of a pose from its predicted NOCS uncertainty: 1 / (1 + σ̄ / σ₀).
+
+    ``mean_variances`` (B, S): the masked mean σ² per stream (NOCS units²); σ̄ is the square root
+    of their mean over the streams, σ₀ = :data:`CONFIDENCE_SIGMA` (5 % of the box diagonal).
+    Monotone in σ̄, so ranking by it is ranking by LaPose's own uncertainty (the evaluation's AP
+    then measures whether the model knows which of its poses are good)."""
+    sigma = mean_variances.float().mean(dim=1).clamp_min(0).sqrt()
+    return 1.0 / (1.0 + sigma / CONFIDENCE_SIGMA)
+
+
+def forward_poses(model: LaPoseNet, scale_net: ScaleNet | None, inputs: dict[str, torch.Tensor],
+                  precision: str = "fp32", keep_maps: bool = False) -> dict[str, torch.Tensor]:
+    """The one inference core: a batch of prepared crops → decoded poses (used by
+    :class:`PoseEstimator` and ``lapose eval``).
+
+    ``inputs`` holds the network inputs (``rgb_conv``/``rgb_dino``, ``coord2d``, ``mask``,
+    ``cat_index``), the crop geometry (``crop_center``, ``crop_size``, ``box_wh``, ``K``) and,
+    with a scale net, ``scale_crop`` and ``scale_full``.  The networks run at ``precision``
+    (:mod:`lapose.model.precision`); decoding runs in fp32.  Returns ``R`` (B, 3, 3) object →
+    camera (OpenCV camera frame), ``t_norm`` (B, 3) = t/d, ``s_norm`` (B, 3) unit-diagonal extents,
+    ``d`` (B,) metres (scale net, clamped to :data:`MIN_DIAGONAL_M`; the category mean without a
+    scale net; ‖size‖ in metric mode), ``var_<stream>`` (B,) masked mean σ² per stream,
+    ``confidence`` (B,) (:func:`pose_confidence`), and with ``keep_maps`` the μ / log σ² maps.
+    """
+    check_precision(precision)
+    cfg = model.config
+    device = inputs["coord2d"].device
+    with forward_context(device, precision):
+        raw = model(rgb_conv=inputs.get("rgb_conv"), rgb_dino=inputs.get("rgb_dino"), coord2d=inputs["coord2d"],
+                    mask=inputs["mask"], cat_index=inputs["cat_index"])
+    out = outputs_to_fp32(raw)
+    cat, wh = inputs["cat_index"], inputs["box_wh"]
+    R, t_dec = decode_pose(out["rot6d"], out["delta_t"], inputs["crop_center"], inputs["crop_size"], wh,
+                           inputs["K"], cfg.out_res)
+    if cfg.scale_agnostic:
+        t_norm, s_norm = t_dec, normalise_size(out["size"])
+        if scale_net is not None:
+            with forward_context(device, precision):
+                d = scale_net(inputs["scale_crop"], inputs["scale_full"], cat, wh)
+            d = d.float().clamp_min(MIN_DIAGONAL_M)
+        else:
+            d = torch.as_tensor([mean_diagonal(int(c) + 1) for c in cat.tolist()], dtype=torch.float32,
+                                device=device)
+    else:  # ablation B: the network predicts metric translation and size directly
+        d = out["size"].norm(dim=1).clamp_min(MIN_DIAGONAL_M)
+        t_norm, s_norm = t_dec / d[:, None], out["size"] / d[:, None]
+    res: dict[str, torch.Tensor] = {"R": R, "t_norm": t_norm, "s_norm": s_norm, "d": d}
+    mask = inputs["mask"].float()
+    area = mask.sum(dim=(1, 2, 3))
+    variances = []
+    for stream in ("conv", "dino"):
+        key = f"log_var_{stream}"
+        if key in out:
+            var = out[key].exp()
+            masked = (var * mask).sum(dim=(1, 2, 3)) / area.clamp_min(1)
+            res[f"var_{stream}"] = torch.where(area > 0, masked, var.mean(dim=(1, 2, 3)))
+            variances.append(res[f"var_{stream}"])
+    res["confidence"] = (pose_confidence(torch.stack(variances, dim=1)) if variances
+                         else torch.ones_like(d))
+    if keep_maps:
+        for key in ("mu_conv", "mu_dino", "log_var_conv", "log_var_dino"):
+            if key in out:
+                res[key] = out[key]
+    return res
 
 
 def _file_id(path: str) -> str:
@@ -89,10 +152,13 @@ def _file_id(path: str) -> str:
 class PoseEstimator:
     """Batched LaPose inference on whole frames with detections."""
 
-    def __init__(self, model: LaPoseNet, scale_net: ScaleNet | None = None, device: str | torch.device = "cpu",
-                 batch_size: int = 16, model_id: str = "unsaved", version: str = __version__) -> None:
+    def __init__(self, model: LaPoseNet, scale_net: ScaleNet | None = None, device: str | torch.device = "auto",
+                 batch_size: int = 16, model_id: str = "unsaved", version: str = __version__,
+                 precision: str = "fp32") -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        #: Network precision (``fp32`` or ``bf16`` autocast; decoding stays fp32).
+        self.precision = check_precision(precision)
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.scale_net = scale_net.to(self.device).eval() if scale_net is not None else None
@@ -105,7 +171,7 @@ class PoseEstimator:
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, scale_checkpoint: str | os.PathLike | None = None,
-                        device: str = "cpu", batch_size: int = 16) -> "PoseEstimator":
+                        device: str = "auto", batch_size: int = 16, precision: str = "fp32") -> "PoseEstimator":
         """Load a pose checkpoint; the scale net comes from ``scale_checkpoint`` or, if absent,
         from the pose checkpoint itself when it embeds one."""
         path = os.fspath(path)
@@ -113,7 +179,8 @@ class PoseEstimator:
         loaded = load_checkpoint(path, device=dev)
         scale = load_scale_checkpoint(scale_checkpoint, device=dev) if scale_checkpoint is not None \
             else loaded.scale_net
-        return cls(loaded.model, scale, dev, batch_size, model_id=_file_id(path), version=loaded.lapose_version)
+        return cls(loaded.model, scale, dev, batch_size, model_id=_file_id(path), version=loaded.lapose_version,
+                   precision=precision)
 
     @property
     def model_id(self) -> str:
@@ -202,35 +269,24 @@ class PoseEstimator:
         def stack(key: str, dtype=torch.float32) -> torch.Tensor:
             return torch.as_tensor(np.stack([it[key] for it in chunk]), dtype=dtype, device=dev)
 
-        cat = stack("cat_index", torch.int64)
-        out = self.model(rgb_conv=stack("rgb_conv") if cfg.uses_conv else None,
-                         rgb_dino=stack("rgb_dino") if cfg.uses_dino else None,
-                         coord2d=stack("coord2d"), mask=stack("mask"), cat_index=cat)
-        center, size_px, wh, K = stack("crop_center"), stack("crop_size"), stack("box_wh"), stack("K")
-        R, t_dec = decode_pose(out["rot6d"], out["delta_t"], center, size_px, wh, K, cfg.out_res)
-        if cfg.scale_agnostic:
-            t_norm, s_norm = t_dec, normalise_size(out["size"])
-            if self.scale_net is not None:
-                full = torch.as_tensor(np.stack([full_cache[it["frame"]] for it in chunk]), device=dev)
-                d = self.scale_net(stack("scale_crop"), full, cat, wh).clamp_min(MIN_DIAGONAL_M)
-            else:
-                d = torch.as_tensor([mean_diagonal(int(c) + 1) for c in cat.tolist()], device=dev)
-        else:  # ablation B: the network predicts metric translation and size directly
-            d = out["size"].norm(dim=1).clamp_min(MIN_DIAGONAL_M)
-            t_norm, s_norm = t_dec / d[:, None], out["size"] / d[:, None]
-        mask = stack("mask")
-        unc: dict[str, np.ndarray] = {}
-        for s in ("conv", "dino"):
-            key = f"log_var_{s}"
-            if key in out:
-                var = out[key].exp()
-                area = mask.sum(dim=(1, 2, 3))
-                masked = (var * mask).sum(dim=(1, 2, 3)) / area.clamp_min(1)
-                unc[s] = torch.where(area > 0, masked, var.mean(dim=(1, 2, 3))).cpu().numpy()
-        R, t_norm, s_norm, d = (x.double().cpu().numpy() for x in (R, t_norm, s_norm, d))
+        inputs = {k: stack(k) for k in ("coord2d", "mask", "crop_center", "crop_size", "box_wh", "K")}
+        inputs["cat_index"] = stack("cat_index", torch.int64)
+        if cfg.uses_conv:
+            inputs["rgb_conv"] = stack("rgb_conv")
+        if cfg.uses_dino:
+            inputs["rgb_dino"] = stack("rgb_dino")
+        if self.scale_net is not None and cfg.scale_agnostic:
+            inputs["scale_crop"] = stack("scale_crop")
+            inputs["scale_full"] = torch.as_tensor(np.stack([full_cache[it["frame"]] for it in chunk]), device=dev)
+        res = forward_poses(self.model, self.scale_net, inputs, self.precision)
+        streams = [s for s in ("conv", "dino") if f"var_{s}" in res]
+        unc = {s: res[f"var_{s}"].cpu().numpy() for s in streams}
+        conf = res["confidence"].double().cpu().numpy()
+        R, t_norm, s_norm, d = (res[k].double().cpu().numpy() for k in ("R", "t_norm", "s_norm", "d"))
         results = []
         for i in range(len(chunk)):
             results.append(PoseResult(R=R[i], t=t_norm[i] * d[i], size=s_norm[i] * d[i], t_norm=t_norm[i],
                                       s_norm=s_norm[i], d=float(d[i]),
-                                      uncertainty={k: float(v[i]) for k, v in unc.items()}))
+                                      uncertainty={k: float(v[i]) for k, v in unc.items()},
+                                      confidence=float(conf[i])))
         return results

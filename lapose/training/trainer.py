@@ -29,7 +29,9 @@ from typing import Callable
 
 import torch
 
-from lapose.data.dataset import MixedSampler, NocsInstanceDataset, SampleConfig, SourceSpec, collate
+from lapose.device import resolve_device
+from lapose.data.dataset import (EpochTaggedSampler, MixedSampler, NocsInstanceDataset, SampleConfig, SourceSpec,
+                                 collate)
 
 logger = logging.getLogger("lapose.training")
 
@@ -75,6 +77,11 @@ class TrainConfig:
     dino_weights: str | None = None
     conv_weights: str | None = None
     augment: bool = True
+    #: Forward-pass precision: ``fp32`` or ``bf16`` autocast (losses and pose decoding stay fp32;
+    #: :mod:`lapose.model.precision`).
+    precision: str = "fp32"
+    #: Keep the DataLoader worker processes alive across epochs (no re-spawn per epoch).
+    persistent_workers: bool = True
     #: Dynamic zoom-in of the crop (off: the deterministic test crop, e.g. to overfit a few samples).
     dzi: bool = True
     #: Re-read every source's list file at the start of each epoch (train while a generator adds images).
@@ -88,15 +95,6 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def resolve_training_device(device: str) -> torch.device:
-    """``auto`` → the first CUDA GPU when one is visible, else the CPU."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    from lapose.model.inference import resolve_device
-
-    return resolve_device(device)
 
 
 # ------------------------------------------------------------------------------------------
@@ -182,13 +180,19 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def pose_losses(model, batch: dict) -> dict[str, torch.Tensor]:
-    """All LaPose loss terms of a collated batch (:func:`lapose.data.dataset.collate`)."""
+def pose_losses(model, batch: dict, precision: str = "fp32") -> dict[str, torch.Tensor]:
+    """All LaPose loss terms of a collated batch (:func:`lapose.data.dataset.collate`).
+
+    ``precision`` applies to the network forward only; the outputs are cast to fp32 before the
+    losses (:mod:`lapose.model.precision`)."""
     from lapose.losses import PoseTargets, lapose_loss
+    from lapose.model.precision import forward_context, outputs_to_fp32
 
     cfg = model.config
-    out = model(rgb_conv=batch.get("rgb_conv"), rgb_dino=batch.get("rgb_dino"), coord2d=batch["coord2d"],
-                mask=batch["mask"], cat_index=batch["cat_index"])
+    with forward_context(batch["coord2d"].device, precision):
+        out = model(rgb_conv=batch.get("rgb_conv"), rgb_dino=batch.get("rgb_dino"), coord2d=batch["coord2d"],
+                    mask=batch["mask"], cat_index=batch["cat_index"])
+    out = outputs_to_fp32(out)
     targets = PoseTargets(nocs=batch["nocs"], mask=batch["mask_gt"], R=batch["R"], t=batch["t"], size=batch["size"],
                           symmetric=batch["symmetric"], crop_center=batch["crop_center"],
                           crop_size=batch["crop_size"], box_wh=batch["box_wh"], K=batch["K"],
@@ -208,9 +212,13 @@ def evaluate_loss(model, batch: dict) -> dict[str, float]:
     return {k: float(v) for k, v in terms.items() if k in LOSS_TERMS}
 
 
-def scale_losses(net, batch: dict) -> dict[str, torch.Tensor]:
-    """L1 between the predicted diagonal and d·‖size/d‖ (metres)."""
-    pred = net(batch["scale_crop"], batch["scale_full"], batch["cat_index"], batch["box_wh"])
+def scale_losses(net, batch: dict, precision: str = "fp32") -> dict[str, torch.Tensor]:
+    """L1 between the predicted diagonal and d·‖size/d‖ (metres); the L1 is taken in fp32."""
+    from lapose.model.precision import forward_context
+
+    with forward_context(batch["cat_index"].device, precision):
+        pred = net(batch["scale_crop"], batch["scale_full"], batch["cat_index"], batch["box_wh"])
+    pred = pred.float()
     target = batch["d"] * batch["size_norm"].norm(dim=1)
     err = (pred - target).abs()
     return {"total": err.mean(), "abs_err_m": err.detach().mean(),
@@ -240,14 +248,17 @@ class _Run:
     """The shared epoch/step loop of both trainers."""
 
     def __init__(self, config: TrainConfig, net: torch.nn.Module, sample: SampleConfig,
-                 loss_fn: Callable[[torch.nn.Module, dict], dict], terms: tuple[str, ...], kind: str) -> None:
+                 loss_fn: Callable[[torch.nn.Module, dict, str], dict], terms: tuple[str, ...], kind: str) -> None:
         self.config, self.net, self.loss_fn, self.terms, self.kind = config, net, loss_fn, terms, kind
         if config.batch_size < 2:
             raise ValueError(f"batch_size must be >= 2 (BatchNorm in the size head), got {config.batch_size}")
         if config.epochs < 1:
             raise ValueError(f"epochs must be >= 1, got {config.epochs}")
+        from lapose.model.precision import check_precision
+
+        check_precision(config.precision)
         self.out = Path(config.out)
-        self.device = resolve_training_device(config.device)
+        self.device = resolve_device(config.device)
         self.sample_config = sample
         self.dataset = NocsInstanceDataset(config.sources, sample, seed=config.seed)
         spe = config.samples_per_epoch or len(self.dataset)
@@ -260,20 +271,29 @@ class _Run:
             self.total_steps = min(self.total_steps, int(config.max_steps))
         self.params = [p for p in net.parameters() if p.requires_grad]
         self.optimizer = build_optimizer(self.params, config.optim)
+        self._loader = None
 
     def loader(self, epoch: int):
+        """The DataLoader of ``epoch``.  One loader serves every epoch (its workers stay alive; the
+        epoch travels with each index) unless the sources are re-read every epoch."""
         from torch.utils.data import DataLoader
 
         if self.config.refresh_sources and epoch > 0:
             self.dataset = NocsInstanceDataset(self.config.sources, self.sample_config, seed=self.config.seed)
             self.sampler = MixedSampler(self.dataset.source_lengths, [s.weight for s in self.config.sources],
                                         self.sampler.samples_per_epoch, seed=self.config.seed)
+            self._loader = None
         self.instances_seen_by_epoch.append(len(self.dataset))
         self.dataset.set_epoch(epoch)
         self.sampler.set_epoch(epoch)
-        return DataLoader(self.dataset, batch_size=self.config.batch_size, sampler=list(self.sampler),
-                          num_workers=self.config.workers, collate_fn=collate, drop_last=True,
-                          persistent_workers=False, pin_memory=self.device.type == "cuda")
+        if self._loader is None:
+            persistent = self.config.persistent_workers and self.config.workers > 0
+            self._loader = DataLoader(self.dataset, batch_size=self.config.batch_size,
+                                      sampler=EpochTaggedSampler(self.sampler), num_workers=self.config.workers,
+                                      collate_fn=collate, drop_last=True, persistent_workers=persistent,
+                                      prefetch_factor=4 if self.config.workers > 0 else None,
+                                      pin_memory=self.device.type == "cuda")
+        return self._loader
 
     def state(self, epoch_done: int, step: int) -> dict:
         return {"kind": self.kind, "epoch_done": epoch_done, "step": step,
@@ -327,7 +347,7 @@ class _Run:
                     factor = lr_factor(step, self.total_steps, cfg.optim)
                     for group in self.optimizer.param_groups:
                         group["lr"] = cfg.optim.lr * factor
-                    terms = self.loss_fn(self.net, batch)
+                    terms = self.loss_fn(self.net, batch, cfg.precision)
                     loss = terms["total"]
                     if not torch.isfinite(loss):
                         raise FloatingPointError(f"non-finite loss at step {step}: {float(loss)}")
@@ -366,7 +386,8 @@ class _Run:
     def _eval_losses(self, batch: dict) -> dict:
         self.net.eval()
         try:
-            return {k: float(v) for k, v in self.loss_fn(self.net, batch).items() if k in self.terms}
+            return {k: float(v) for k, v in self.loss_fn(self.net, batch, self.config.precision).items()
+                    if k in self.terms}
         finally:
             self.net.train()
 

@@ -87,7 +87,7 @@ def _nocs_ap(pred_match: np.ndarray, pred_scores: np.ndarray, n_gt: int) -> floa
     """NOCS ``compute_ap_from_matches_scores`` transcribed (padding, right-to-left max, recall steps)."""
     if n_gt == 0:
         return float("nan")
-    order = np.argsort(-pred_scores, kind="stable")
+    order = np.argsort(pred_scores)[::-1]          # the public code's call, ties included
     tp = (pred_match[order] > -1).astype(float)
     precisions = np.cumsum(tp) / (np.arange(len(tp)) + 1)
     recalls = np.cumsum(tp) / n_gt
@@ -111,7 +111,7 @@ def reference_aps(records, iou_thresholds, pose_pairs, *, normalise: bool, metho
         for rec in records:
             gi = np.nonzero(np.asarray(rec["gt_class_ids"]) == c)[0]
             pi = np.nonzero(np.asarray(rec["pred_class_ids"]) == c)[0]
-            pi = pi[np.argsort(-np.asarray(rec["pred_scores"])[pi], kind="stable")]
+            pi = pi[np.argsort(np.asarray(rec["pred_scores"])[pi])[::-1]]   # as compute_3d_matches
             gRT = np.asarray(rec["gt_RTs"], float)[gi]
             pRT = np.asarray(rec["pred_RTs"], float)[pi]
             if normalise:

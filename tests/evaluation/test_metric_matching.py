@@ -108,3 +108,32 @@ def test_unclipped_nan_errors_follow_the_nocs_loops():
     ref_iou, ref_pose = reference_aps(records, IOUS, PAIRS, normalise=False, clip=False)
     np.testing.assert_allclose(aps.iou, ref_iou, atol=1e-12, equal_nan=True)
     np.testing.assert_allclose(aps.pose, ref_pose, atol=1e-12, equal_nan=True)
+
+
+def test_tied_scores_are_ordered_as_the_public_code_orders_them(crowded):
+    # lapose eval with ground-truth masks gives every prediction the score 1.0: the AP then
+    # depends on the order of ties, which must be the public code's np.argsort(s)[::-1].
+    tied = [{**rec, "pred_scores": np.ones(len(rec["pred_scores"]))} for rec in crowded]
+    flat = FlatResults.from_records(tied)
+    aps = compute_pass_aps(flat, IOUS, PAIRS)
+    ref_iou, ref_pose = reference_aps(tied, IOUS, PAIRS, normalise=False)
+    np.testing.assert_allclose(aps.iou, ref_iou, atol=1e-12, equal_nan=True)
+    np.testing.assert_allclose(aps.pose, ref_pose, atol=1e-12, equal_nan=True)
+    # A stable (input-order) ranking of the same ties gives other APs, so the order matters here.
+    from lapose.evaluation.ap import voc_ap
+
+    scores = np.ones(40)
+    matched = np.zeros(40, bool)
+    matched[:10] = True
+    assert voc_ap(matched, scores, 10) != pytest.approx(1.0)          # the public order puts these last
+    assert np.array_equal(np.argsort(scores)[::-1][:3], [39, 38, 37])
+
+
+def test_descending_score_order_is_numpys_argsort_reversed():
+    from lapose.evaluation.ap import descending_score_order
+
+    rng = np.random.default_rng(0)
+    for n in (3, 17, 200):
+        s = rng.integers(0, 4, n).astype(float)       # many ties, also above numpy's insertion-sort size
+        assert np.array_equal(descending_score_order(s), np.argsort(s)[::-1])
+        assert np.all(np.diff(s[descending_score_order(s)]) <= 0)

@@ -1,5 +1,4 @@
 """Network shapes per preset, forward/backward, gradient flow, frozen stream, input checking."""
-import time
 
 import pytest
 import torch
@@ -52,18 +51,14 @@ def test_small_checkpoint_budget():
     assert n_bytes < 30e6
 
 
-def test_tiny_forward_is_fast_and_backward_runs():
+def test_tiny_forward_is_deterministic_and_backward_runs():
+    # Speed lives in bench/ (bench_train.py, `lapose bench model`), not in timed assertions.
     model = build_model("tiny", announce=False)
     inp = model.example_inputs(4)
     model.eval()
     with torch.no_grad():
-        model(**inp)
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            model(**inp)
-            times.append(time.perf_counter() - t0)
-    assert sorted(times)[1] < 0.5
+        first, second = model(**inp), model(**inp)
+    assert all(torch.equal(first[k], second[k]) for k in first)
     model.train()
     out = model(**inp)
     sum(v.mean() for v in out.values()).backward()

@@ -138,3 +138,58 @@ def test_cli_train_and_train_scale(tmp_path, capsys):
     assert net.cfg.img_size == 64
     assert main(["train", "--data", str(FIXTURE), "--out", str(tmp_path / "r2"), "--mix", "1:2"]) == 2
     assert "--mix" in capsys.readouterr().err
+
+
+def test_bf16_training_runs_resumes_identically_and_keeps_losses_fp32(tmp_path, monkeypatch):
+    ref = train(_config(tmp_path / "ref", precision="bf16"))
+    assert np.isfinite(ref.last_losses["total"])
+    real_save = trainer_mod.atomic_torch_save
+    calls = {"n": 0}
+
+    def save_then_die(obj, path):
+        real_save(obj, path)
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt("simulated kill after epoch 1")
+
+    monkeypatch.setattr(trainer_mod, "atomic_torch_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(tmp_path / "killed", precision="bf16"))
+    monkeypatch.setattr(trainer_mod, "atomic_torch_save", real_save)
+    resumed = train(_config(tmp_path / "killed", precision="bf16", resume=True))
+    ref_state = load_checkpoint(ref.final).model.state_dict()
+    state = load_checkpoint(resumed.final).model.state_dict()
+    for key, value in ref_state.items():
+        assert torch.equal(value, state[key]), key
+        assert value.dtype == torch.float32 or not value.is_floating_point()   # master weights stay fp32
+    with pytest.raises(ValueError, match="precision must be one of"):
+        train(_config(tmp_path / "bad", precision="fp16"))
+
+
+def test_pose_losses_are_fp32_under_bf16():
+    from lapose.data.dataset import NocsInstanceDataset, SampleConfig, collate
+    from lapose.model.network import build_model
+
+    model = build_model("tiny", announce=False).train()
+    ds = NocsInstanceDataset([SourceSpec(str(FIXTURE))], SampleConfig.for_model(model.config), seed=0)
+    batch = collate([ds[i] for i in range(4)])
+    terms = trainer_mod.pose_losses(model, batch, "bf16")
+    assert all(v.dtype == torch.float32 for v in terms.values())
+    fp32 = trainer_mod.pose_losses(model, batch, "fp32")
+    # bf16 keeps ~3 significant digits in the network; the losses agree to a few per cent.
+    assert float(terms["total"]) == pytest.approx(float(fp32["total"]), rel=0.05)
+
+
+@pytest.mark.slow
+def test_persistent_workers_give_the_same_samples_as_fresh_workers(tmp_path):
+    # The epoch travels with each index (EpochTaggedSampler), so a worker kept alive across epochs
+    # builds every epoch's own augmentation: the same run as with re-spawned workers.
+    runs = {}
+    for name, persistent in (("fresh", False), ("kept", True)):
+        runs[name] = train(_config(tmp_path / name, epochs=3, workers=1, persistent_workers=persistent))
+    a = load_checkpoint(runs["fresh"].final).model.state_dict()
+    b = load_checkpoint(runs["kept"].final).model.state_dict()
+    for key, value in a.items():
+        assert torch.equal(value, b[key]), key
+    la, lb = read_log(tmp_path / "fresh" / "log.csv"), read_log(tmp_path / "kept" / "log.csv")
+    assert [r["total"] for r in la] == [r["total"] for r in lb]
