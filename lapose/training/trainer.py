@@ -288,7 +288,11 @@ class _Run:
         self.sampler.set_epoch(epoch)
         if self._loader is None:
             persistent = self.config.persistent_workers and self.config.workers > 0
-            self._loader = DataLoader(self.dataset, batch_size=self.config.batch_size,
+            # The loader draws its workers' base seed from its own generator, not from torch's
+            # global RNG: kept or re-spawned workers, and a resumed run, then leave the global
+            # stream (dropout, drop-path) exactly where an uninterrupted run leaves it.
+            seeds = torch.Generator().manual_seed(self.config.seed)
+            self._loader = DataLoader(self.dataset, batch_size=self.config.batch_size, generator=seeds,
                                       sampler=EpochTaggedSampler(self.sampler), num_workers=self.config.workers,
                                       collate_fn=collate, drop_last=True, persistent_workers=persistent,
                                       prefetch_factor=4 if self.config.workers > 0 else None,
