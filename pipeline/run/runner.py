@@ -834,8 +834,8 @@ def _repose(prep: PreparedRun, estimator: Estimator, cached: dict[int, _Cached],
             items: list[tuple[int, int, int]]) -> dict[tuple[int, int], tuple]:
     """Pose again the cached detections ``(frame, index, class_id)`` with a new category.
 
-    Returns ``(frame, index) → (R, t_norm, s_norm, d, uncertainty)``; a frame that can no longer be read
-    keeps its cached poses (a warning says so).
+    Returns ``(frame, index) → (R, t_norm, s_norm, d, uncertainty)``; a frame that can no longer be read,
+    or whose new pose inference fails, keeps its cached poses (a warning says so).
     """
     if not items:
         return {}
@@ -865,7 +865,12 @@ def _repose(prep: PreparedRun, estimator: Estimator, cached: dict[int, _Cached],
                 keys.append([(f, i) for i, _ in by_frame[f]])
             if not batch:
                 continue
-            for frame_keys, poses in zip(keys, estimator.predict(batch)):
+            try:
+                predicted = estimator.predict(batch)
+            except Exception as exc:  # noqa: BLE001 - the cached poses are still a usable answer
+                LOG.warning("posing relabelled objects again failed (%s); their cached poses are kept", exc)
+                continue
+            for frame_keys, poses in zip(keys, predicted):
                 for key, p in zip(frame_keys, poses):
                     out[key] = (np.asarray(p.R, np.float64), np.asarray(p.t_norm, np.float64),
                                 np.asarray(p.s_norm, np.float64), float(p.d),

@@ -229,3 +229,25 @@ def test_run_repairs_detector_noise_and_reposes_relabelled_objects(tmp_path, seq
     # relabelled cans were posed again, as bottles.
     first, again = estimator.calls
     assert [len(f) for f in first] == [2, 2, 2, 2, 3, 2] and again == [[1], [1]]
+
+
+class _FailingOnRepose(_RecordingEstimator):
+    def predict(self, frames):
+        if self.calls:
+            raise RuntimeError("out of memory")
+        return super().predict(frames)
+
+
+def test_failed_reposing_keeps_the_cached_poses(tmp_path, seq_factory, tiny_checkpoint):
+    from lapose.formats.poses import read_poses
+    from lapose.model.inference import PoseEstimator
+    from pipeline.run.runner import RunConfig, run_pipeline
+
+    seq = seq_factory(tmp_path, frames=6)
+    estimator = _FailingOnRepose(PoseEstimator.from_checkpoint(tiny_checkpoint))
+    cfg = RunConfig(input=str(seq["frames"]), out=str(tmp_path / "out"), min_score=0.3, overlays=False,
+                    progress="none")
+    summary = run_pipeline(cfg, estimator=estimator, detector=_FlippingDetector(seq["masks"]))
+    assert summary.tracks == 2 and not summary.failed
+    frames = read_poses(tmp_path / "out" / "poses.jsonl")
+    assert frames[1].instances[1].category == "bottle" and frames[1].instances[1].extra["detected_category"] == "can"
