@@ -7,8 +7,8 @@ shared and noisy).  Printed per run: wall seconds, frames/s over the wall time, 
 loaded).  Then Ray's bare start-up (``ray.init`` + ``ray.shutdown`` in a fresh process) and a
 frames/s-vs-workers estimate from the measured per-frame worker and driver costs.
 
-    .venv/bin/python bench/bench_batch.py                      # 4 copies, 2 rounds, ray with 2 workers
-    .venv/bin/python bench/bench_batch.py --copies 4 --rounds 2 --workers 1 2 --overlays
+    .venv/bin/python bench/bench_batch.py          # 4 copies, 2 rounds: local 1 and 2 threads, ray 1 and 2 workers
+    .venv/bin/python bench/bench_batch.py --copies 4 --rounds 2 --threads 2 --workers 2 --overlays
 """
 from __future__ import annotations
 
@@ -26,11 +26,12 @@ REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "examples" / "sample_sequence"
 
 
-def run_batch(out: Path, copies: int, engine: str, workers: int, threads: int, overlays: bool) -> dict:
+def run_batch(out: Path, copies: int, engine: str, workers: int, overlays: bool) -> dict:
+    """One ``lapose batch`` process; ``workers``: Ray workers, or the local engine's torch threads."""
     seqs = [f"s{k}={SAMPLE}" for k in range(1, copies + 1)]
     cmd = [sys.executable, "-m", "lapose", "batch", *seqs, "--out", str(out), "--gt-masks", "--progress", "none",
            "--engine", engine]
-    cmd += ["--workers", str(workers)] if engine == "ray" else ["--threads", str(threads)]
+    cmd += ["--workers", str(workers)] if engine == "ray" else ["--threads", str(workers)]
     if not overlays:
         cmd.append("--no-overlays")
     t0 = time.perf_counter()
@@ -43,10 +44,25 @@ def run_batch(out: Path, copies: int, engine: str, workers: int, threads: int, o
     stages = [json.loads((out / name / "summary.json").read_text())["stage_seconds"] for name in record["sequences"]]
     worker_s = sum(st.get(k, 0.0) for st in stages for k in ("decode", "detect", "pose"))
     driver_s = sum(st.get(k, 0.0) for st in stages for k in ("write", "export", "overlay"))
-    return {"engine": engine, "workers": workers if engine == "ray" else 1, "wall": wall, "frames": frames,
+    return {"engine": engine, "workers": workers, "wall": wall, "frames": frames,
             "fps": frames / wall, "ray_init": record.get("ray_init_seconds"),
             "first_result": record.get("first_result_seconds"), "worker_s_per_frame": worker_s / frames,
             "driver_s_per_frame": driver_s / frames}
+
+
+def wait_for_ray_workers_to_exit(timeout: float = 120.0) -> None:
+    """Ray's worker processes outlive the driver by some seconds; the next run must not share the CPUs."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < timeout:
+        busy = False
+        for pid in (p for p in os.listdir("/proc") if p.isdigit()):
+            try:
+                busy |= b"FramePoser" in Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                pass
+        if not busy:
+            return
+        time.sleep(1.0)
 
 
 def ray_startup_seconds() -> float:
@@ -60,30 +76,34 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--copies", type=int, default=4, help="copies of the bundled sample (24 frames each)")
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--workers", type=int, nargs="+", default=[2], help="Ray worker counts to measure")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads of the local engine")
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="Ray worker counts to measure")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads of the local engine")
     ap.add_argument("--overlays", action="store_true", help="also draw overlays and the video (driver work)")
     args = ap.parse_args()
     print(f"{os.cpu_count()} CPUs; {args.copies} x {SAMPLE.name} (GT masks, shipped model), "
-          f"overlays {'on' if args.overlays else 'off'}; local: {args.threads} torch threads, ray: 1 per worker")
+          f"overlays {'on' if args.overlays else 'off'}; local: torch threads {args.threads}, ray: 1 thread per worker")
+    configs = [("local", t) for t in args.threads] + [("ray", w) for w in args.workers]
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp:
         for r in range(args.rounds):
-            for engine, workers in [("local", 1)] + [("ray", w) for w in args.workers]:
+            for engine, workers in configs:
                 out = Path(tmp) / f"{engine}{workers}-{r}"
-                res = run_batch(out, args.copies, engine, workers, args.threads, args.overlays)
+                res = run_batch(out, args.copies, engine, workers, args.overlays)
+                wait_for_ray_workers_to_exit()
                 res["round"] = r + 1
                 results.append(res)
                 shutil.rmtree(out)
                 extra = "" if engine == "local" else \
                     f"  ray.init {res['ray_init']:.1f} s, first results after {res['first_result']:.1f} s"
-                print(f"round {r + 1} {engine:5s} workers {res['workers']}: {res['wall']:6.1f} s wall, "
+                what = f"workers {workers}" if engine == "ray" else f"threads {workers}"
+                print(f"round {r + 1} {engine:5s} {what}: {res['wall']:6.1f} s wall, "
                       f"{res['frames']} frames, {res['fps']:.2f} frames/s{extra}", flush=True)
     print("\nmedian over rounds:")
-    for engine, workers in [("local", 1)] + [("ray", w) for w in args.workers]:
+    for engine, workers in configs:
         rows = sorted((r for r in results if r["engine"] == engine and r["workers"] == workers), key=lambda r: r["fps"])
         mid = rows[len(rows) // 2]
-        print(f"  {engine:5s} workers {workers}: {mid['fps']:.2f} frames/s ({mid['wall']:.1f} s), "
+        what = f"workers {workers}" if engine == "ray" else f"threads {workers}"
+        print(f"  {engine:5s} {what}: {mid['fps']:.2f} frames/s ({mid['wall']:.1f} s), "
               f"worker cost {mid['worker_s_per_frame']:.3f} s/frame, driver cost {mid['driver_s_per_frame']:.3f} s/frame")
     startup = sorted(ray_startup_seconds() for _ in range(2))
     print(f"\nRay bare start-up (import + init + shutdown, fresh process): {startup[0]:.1f} / {startup[1]:.1f} s")

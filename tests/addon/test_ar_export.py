@@ -185,6 +185,23 @@ def test_glb_projection_and_sizes(exported, name):
 
 
 @pytest.mark.blender
+def test_files_pass_usd_validators_and_load_in_trimesh(exported):
+    """USD's own validators (usdz package layout, stage metadata, material bindings, ...) find nothing,
+    and a second glTF reader (trimesh) loads every proxy."""
+    import trimesh
+    from pxr import Usd, UsdValidation
+
+    registry = UsdValidation.ValidationRegistry()
+    validators = [registry.GetOrLoadValidatorByName(m.name) for m in registry.GetAllValidatorMetadata()]
+    assert any("UsdzPackageValidator" in v.GetMetadata().name for v in validators)
+    errors = UsdValidation.ValidationContext(validators).Validate(Usd.Stage.Open(str(exported["sample", "usdz"])))
+    assert [e.GetMessage() for e in errors] == []
+    scene = trimesh.load(str(exported["sample", "glb"]), force="scene")
+    tracks = {i.track_id for fp in exported["sample"] for i in fp.instances}
+    assert len([n for n in scene.graph.nodes_geometry]) == len(tracks)
+
+
+@pytest.mark.blender
 def test_metadata_names_and_categories(exported):
     from pxr import Usd
 
