@@ -30,7 +30,7 @@ def run_batch(out: Path, copies: int, engine: str, workers: int, overlays: bool)
     """One ``lapose batch`` process; ``workers``: Ray workers, or the local engine's torch threads."""
     seqs = [f"s{k}={SAMPLE}" for k in range(1, copies + 1)]
     cmd = [sys.executable, "-m", "lapose", "batch", *seqs, "--out", str(out), "--gt-masks", "--progress", "none",
-           "--engine", engine]
+           "--engine", engine, "--fuse", "off"]  # SfM/fusion (driver-side, per sequence) measured in bench_fusion
     cmd += ["--workers", str(workers)] if engine == "ray" else ["--threads", str(workers)]
     if not overlays:
         cmd.append("--no-overlays")
@@ -51,14 +51,16 @@ def run_batch(out: Path, copies: int, engine: str, workers: int, overlays: bool)
 
 
 def wait_for_ray_workers_to_exit(timeout: float = 120.0) -> None:
-    """Ray's worker processes outlive the driver by some seconds; the next run must not share the CPUs."""
+    """Ray's worker processes outlive the driver by some seconds (orphans, parent pid 1); the next run
+    must not share the CPUs with them.  Other Ray jobs' workers (with a live raylet) are ignored."""
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < timeout:
         busy = False
         for pid in (p for p in os.listdir("/proc") if p.isdigit()):
             try:
-                busy |= b"FramePoser" in Path(f"/proc/{pid}/cmdline").read_bytes()
-            except OSError:
+                orphan = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1] == "1"
+                busy |= orphan and b"FramePoser" in Path(f"/proc/{pid}/cmdline").read_bytes()
+            except (OSError, IndexError):
                 pass
         if not busy:
             return

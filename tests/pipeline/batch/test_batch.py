@@ -169,6 +169,22 @@ def test_list_file_names_and_relative_paths(sequences, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ Ray
+def _descends_from_us(pid: int) -> bool:
+    """True when ``pid`` is a descendant of this test process (our Ray instance's workers are children
+    of its raylet, a child of this process): other Ray jobs on the machine are never touched."""
+    for _ in range(6):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            return False
+        pid = int(stat.rsplit(")", 1)[1].split()[1])
+        if pid == os.getpid():
+            return True
+        if pid <= 1:
+            return False
+    return False
+
+
 def _kill_one_worker() -> list[int]:
     """SIGKILL one Ray Data worker of this batch (found by its process title); returns the pids killed."""
     for pid in sorted(int(p) for p in os.listdir("/proc") if p.isdigit()):
@@ -176,7 +192,7 @@ def _kill_one_worker() -> list[int]:
             cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
         except OSError:
             continue
-        if "MapWorker(MapBatches(FramePoser))" in cmd:
+        if "MapWorker(MapBatches(FramePoser))" in cmd and _descends_from_us(pid):
             os.kill(pid, signal.SIGKILL)
             return [pid]
     return []
