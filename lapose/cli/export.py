@@ -1,4 +1,4 @@
-"""``lapose export``: poses.jsonl → USDZ (iOS Quick Look) or GLB (Android Scene Viewer, ``<model-viewer>``).
+"""``lapose export``: poses.jsonl / world.json → USDZ (iOS Quick Look) or GLB (Android Scene Viewer, ``<model-viewer>``).
 
 The Blender add-on builds the scene (``blender_io.import_poses``, the same as File > Import) and
 ships it with Blender's own USD / glTF exporters (``addon/ar_export.py``); this command only runs
@@ -28,6 +28,17 @@ def resolve_format(out: str, fmt: str | None) -> str:
     return fmt
 
 
+def poses_for(path: str) -> str:
+    """The poses file of ``lapose export``'s input: a poses file itself, or the one a world.json belongs
+    to (``world.json`` ↔ ``poses.jsonl``, ``NAME.world.json`` ↔ ``NAME.jsonl``, as the add-on pairs them)."""
+    p = Path(path)
+    if p.name == "world.json":
+        return str(p.with_name("poses.jsonl"))
+    if p.name.endswith(".world.json"):
+        return str(p.with_name(p.name[: -len(".world.json")] + ".jsonl"))
+    return path
+
+
 def check_poses(path: str) -> int:
     """Validate the poses file before Blender starts; returns its number of object instances."""
     from lapose.formats.poses import read_poses
@@ -45,13 +56,22 @@ def check_poses(path: str) -> int:
 
 def export_for_ar(poses: str | os.PathLike, out: str | os.PathLike, fmt: str | None = None, proxy: str = "BOX",
                   overwrite: bool = False) -> Path:
-    """Export ``poses`` (a poses.jsonl) to ``out`` as USDZ or GLB headless; returns the written path.
+    """Export ``poses`` (a poses.jsonl, or a world.json) to ``out`` as USDZ or GLB headless; returns
+    the written path.  With a world.json (beside the poses file, or given) the add-on's importer builds
+    the fused scene: the camera animated along the solved path, one static proxy per fused object.
 
     ``fmt`` None: from the suffix of ``out``.  ``proxy``: BOX | MESH (category mesh).  The output
     folder must exist; an existing file is replaced only with ``overwrite``.
     """
-    poses, out = os.fspath(poses), os.fspath(out)
+    given, out = os.fspath(poses), os.fspath(out)
     fmt = resolve_format(out, fmt)
+    poses = poses_for(given)
+    if poses != given:
+        if not os.path.isfile(given):
+            raise FileNotFoundError(f"world file not found: {given}")
+        if not os.path.isfile(poses):
+            raise CommandError(f"{given} belongs to the poses file {poses}, which does not exist "
+                               f"(world.json pairs with poses.jsonl, NAME.world.json with NAME.jsonl)")
     check_poses(poses)
     folder = Path(out).resolve().parent
     if not folder.is_dir():
@@ -82,7 +102,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "export", help="export poses for AR viewers as USDZ (iOS Quick Look) or GLB (Android, web)",
         description="The camera (exact intrinsics) and one proxy per tracked object (metric size, animated per "
                     "frame), in metres and y-up, written by Blender's own USD / glTF exporters.")
-    p.add_argument("poses", help="poses.jsonl written by `lapose run` (or by the add-on's export)")
+    p.add_argument("poses", metavar="POSES_OR_WORLD",
+                   help="poses.jsonl written by `lapose run` (or by the add-on's export); with its world.json "
+                        "beside it (sequence fusion), or given instead, the fused scene is exported")
     p.add_argument("--format", choices=tuple(FORMAT_SUFFIXES), help="usdz or glb (default: from --out's suffix)")
     p.add_argument("--out", required=True, help="output file (.usdz or .glb); its folder must exist")
     p.add_argument("--proxy", choices=("BOX", "MESH"), default="BOX",

@@ -202,6 +202,46 @@ def test_files_pass_usd_validators_and_load_in_trimesh(exported):
 
 
 @pytest.mark.blender
+@pytest.mark.parametrize("fmt", ["usdz", "glb"])
+def test_fused_world_exports_moving_camera_and_static_objects(tmp_path, fmt):
+    """world.json (sequence fusion): the camera is animated along the solved path, the fused object is
+    static in the world frame, and the projections still match every registered frame's poses."""
+    from test_addon_world import N_FRAMES, UNREGISTERED, write_fused_run
+
+    poses = Path(write_fused_run(tmp_path / "run"))
+    path = export_for_ar(poses.with_name("world.json"), tmp_path / f"world.{fmt}")
+    frames = P.read_poses(poses)
+    cams, mugs = [], []
+    for fp in frames:
+        if fp.frame == UNREGISTERED:  # holds the previous camera; its poses are the frame's own estimate
+            continue
+        if fmt == "usdz":
+            got = usd_read(path, fp.frame, fp.width, fp.height)
+            for track, (corners, size) in expected(fp).items():
+                assert np.abs(got[track][0] - corners).max() < 0.5
+                np.testing.assert_allclose(got[track][1], size, atol=1e-4)
+            from pxr import Usd, UsdGeom
+
+            stage = Usd.Stage.Open(str(path))
+            time = Usd.TimeCode(fp.frame)
+            cache = UsdGeom.XformCache(time)
+            prims = {p.GetName(): p for p in stage.Traverse()}
+            cams.append(np.array(cache.GetLocalToWorldTransform(prims["LaPose_Camera"])))
+            mugs.append(np.array(cache.GetLocalToWorldTransform(prims["mug_1"])))
+        else:
+            got, _, _ = glb_read(path, fp.frame)
+            for track, (corners, size) in expected(fp).items():
+                assert match_corners(got[track][0], corners) < 0.5
+            glb = Glb(path)
+            names = {n.name: i for i, n in enumerate(glb.g.nodes)}
+            cams.append(glb.world(names["LaPose Camera"], fp.frame / 24.0))
+            mugs.append(glb.world(names["mug 1"], fp.frame / 24.0))
+    assert len(cams) == N_FRAMES - 1
+    assert max(np.abs(c - cams[0]).max() for c in cams) > 0.05      # the camera moves
+    assert max(np.abs(m - mugs[0]).max() for m in mugs) < 1e-5      # the fused mug does not
+
+
+@pytest.mark.blender
 def test_metadata_names_and_categories(exported):
     from pxr import Usd
 
@@ -249,7 +289,8 @@ def _bad_poses(tmp_path, **change) -> Path:
 
 @pytest.mark.parametrize("case, message", [
     ("no_objects", "no objects"), ("no_camera", "K"), ("missing_folder", "does not exist"),
-    ("suffix", "does not end in .glb"), ("exists", "already exists"), ("missing_poses", "not found")])
+    ("suffix", "does not end in .glb"), ("exists", "already exists"), ("missing_poses", "not found"),
+    ("world_without_poses", "which does not exist")])
 def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, capsys, case, message):
     poses, out = SAMPLE_POSES, tmp_path / "out.usdz"
     args = []
@@ -265,6 +306,9 @@ def test_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, capsys, case, m
         out.write_bytes(b"keep me")
     elif case == "missing_poses":
         poses = tmp_path / "none.jsonl"
+    elif case == "world_without_poses":
+        poses = tmp_path / "shot.world.json"
+        poses.write_text("{}")
     before = sorted(p.name for p in tmp_path.rglob("*"))
     assert main(["export", str(poses), "--out", str(out), *args]) == 2
     err = capsys.readouterr().err
