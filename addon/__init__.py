@@ -99,13 +99,15 @@ class IMPORT_SCENE_OT_lapose_poses(bpy.types.Operator, ImportHelper):
     def execute(self, context):
         try:
             summary = bio.import_poses(context.scene, self.filepath, self.proxy_shape, self.footage)
-        except (ValueError, FileNotFoundError) as exc:
+        except (ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         review.rebuild_items(context.scene)
         context.scene.lapose.review_started = False
         if self.auto_key:
             context.scene.tool_settings.use_keyframe_insert_auto = True
+        for warning in summary["warnings"]:
+            self.report({"WARNING"}, f"LaPose: {warning}")
         self.report({"INFO"}, "LaPose: {frames} frames, {tracks} tracks ({created} new, {updated} updated, "
                               "{removed} removed)".format(**summary)
                     + (f"; world.json: solved camera path, {summary['world_objects']} fused object(s)"

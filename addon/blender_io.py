@@ -93,6 +93,25 @@ _NUMBER = re.compile(r"^(.*?)(\d+)(\.[^.]+)$")
 MOVIE_EXTENSIONS = {".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".ogv"}
 
 
+#: Blender's last usable scene frame (MAXFRAME in DNA_scene_types.h).
+BLENDER_MAX_FRAME = 1048574
+
+
+def footage_warnings(frames: list, poses_path: str, spec: dict | None) -> list[str]:
+    """What the user should know about the footage of ``frames``: missing images, a frozen background."""
+    warnings = []
+    paths = [f.image_path(poses_path) for f in frames]
+    missing = [p for p in paths if not os.path.exists(p)]
+    if missing:
+        warnings.append(f"{len(missing)} of {len(paths)} frame images are missing (first: {missing[0]}); "
+                        + ("no footage is shown" if spec is None else "those frames show no or stale footage"))
+    if spec is not None and spec["kind"] == "FILE" and len(set(map(str, paths))) > 1:
+        warnings.append("the frame images are not numbered in step with the frame index (or not in one folder), "
+                        "so Blender cannot play them as a sequence: the background shows only "
+                        f"{os.path.basename(spec['path'])}")
+    return warnings
+
+
 def footage_spec(frames: list, poses_path: str) -> dict | None:
     """How to show the footage of ``frames``: a movie, a numbered image sequence, or a single image.
 
@@ -473,7 +492,8 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
                  with_footage: bool = True) -> dict:
     """Build or update the LaPose setup of ``scene`` from a poses.jsonl file.
 
-    Returns a summary ``{"frames", "tracks", "created", "updated", "removed", "world_objects"}``.
+    Returns a summary ``{"frames", "tracks", "created", "updated", "removed", "world_objects", "warnings"}``
+    (``warnings``: problems that did not stop the import, e.g. missing footage).
     Re-importing updates the same camera and proxies in place (keys are replaced, tracks that
     disappeared are removed); nothing is duplicated.  With the file's world.json (see
     :func:`world_path_for`) the camera follows the solved path and each fused object is one
@@ -483,6 +503,10 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     frames = poses_format.read_poses(filepath)
     if not frames:
         raise ValueError(f"{filepath} holds no frames")
+    beyond = [f.frame for f in frames if not 0 <= f.frame <= BLENDER_MAX_FRAME]
+    if beyond:
+        raise ValueError(f"{filepath}: frame index {beyond[0]} is outside Blender's frame range 0..{BLENDER_MAX_FRAME}; "
+                         f"expected 'frame' to be the 0-based index of the frame in the sequence")
     sizes = {(f.width, f.height) for f in frames}
     if len(sizes) != 1:
         raise ValueError(f"{filepath}: frames have different image sizes {sorted(sizes)}")
@@ -518,6 +542,7 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     scene.frame_start, scene.frame_end = frames[0].frame, frames[-1].frame
 
     spec = footage_spec(frames, filepath) if with_footage else None
+    warnings = footage_warnings(frames, filepath, spec) if with_footage else []
     image = load_footage(spec) if spec else None
     if image is not None:
         set_camera_background(cam_obj.data, image, spec)
@@ -530,11 +555,11 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     tracks = _tracks_of(frames, filepath)
     existing = proxies(scene)
     created = updated = 0
-    all_frames = np.arange(frames[0].frame, frames[-1].frame + 1)
+    frame_range = (frames[0].frame, frames[-1].frame)
     for track_id, items in sorted(tracks.items()):
         obj = existing.pop(track_id, None)
         created, updated = created + (obj is None), updated + (obj is not None)
-        _build_proxy(root, obj, track_id, items, proxy_shape, cameras.__getitem__, all_frames, static.get(track_id))
+        _build_proxy(root, obj, track_id, items, proxy_shape, cameras.__getitem__, frame_range, static.get(track_id))
     removed = 0
     for obj in existing.values():
         bpy.data.objects.remove(obj)
@@ -547,7 +572,7 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
                                          for f in frames])
     scene.frame_set(frames[0].frame)
     return {"frames": len(frames), "tracks": len(tracks), "created": created, "updated": updated,
-            "removed": removed, "world_objects": len(static)}
+            "removed": removed, "world_objects": len(static), "warnings": warnings}
 
 
 def _tracks_of(frames: list, filepath: str) -> dict[int, list]:
@@ -563,8 +588,10 @@ def _tracks_of(frames: list, filepath: str) -> dict[int, list]:
 
 
 def _build_proxy(root: bpy.types.Collection, obj: bpy.types.Object | None, track_id: int, items: list,
-                 proxy_shape: str, camera_at, all_frames: np.ndarray, fused=None) -> bpy.types.Object:
+                 proxy_shape: str, camera_at, frame_range: tuple[int, int], fused=None) -> bpy.types.Object:
     """Create (``obj`` None) or re-key the proxy of one track from its ``(frame, instance)`` items.
+
+    ``frame_range``: (first, last) frame of the imported sequence (the track is hidden on the others).
 
     ``camera_at(frame)``: the OpenCV camera-to-world of that frame.  With ``fused`` (the track's
     world.json object) the proxy is static at its world pose instead of keyed per frame.
@@ -610,12 +637,25 @@ def _build_proxy(root: bpy.types.Collection, obj: bpy.types.Object | None, track
     set_keys(obj, "location", frame_ids, locs, "CONSTANT")
     set_keys(obj, "rotation_quaternion", frame_ids, quats, "CONSTANT")
     set_keys(obj, "scale", frame_ids, scales, "CONSTANT")
-    # Visible only on frames where the track has an instance.
-    present = np.isin(all_frames, frame_ids)
-    hidden = (~present).astype(np.float64)[:, None]
-    set_keys(obj, "hide_render", all_frames, hidden, "CONSTANT")
-    set_keys(obj, "hide_viewport", all_frames, hidden, "CONSTANT")
+    # Visible only on frames where the track has an instance: constant keys where that changes
+    # (one key per gap, not per frame, so a sparse file with large frame numbers stays cheap).
+    key_frames, hidden = visibility_keys(frame_ids, *frame_range)
+    set_keys(obj, "hide_render", key_frames, hidden[:, None], "CONSTANT")
+    set_keys(obj, "hide_viewport", key_frames, hidden[:, None], "CONSTANT")
     return obj
+
+
+def visibility_keys(present: np.ndarray, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
+    """(frames, hidden 0/1) of constant keys that show a track exactly on its ``present`` frames in first..last."""
+    present = np.unique(np.asarray(present, dtype=np.int64))
+    starts = present[np.r_[True, np.diff(present) > 1]]          # first frame of each run
+    ends = present[np.r_[np.diff(present) > 1, True]] + 1        # frame after each run
+    keys = {int(f): 0.0 for f in starts}
+    keys.update({int(f): 1.0 for f in ends if f <= last and int(f) not in keys})
+    if first not in keys:
+        keys[int(first)] = 1.0
+    frames_sorted = np.array(sorted(keys), dtype=np.int64)
+    return frames_sorted, np.array([keys[int(f)] for f in frames_sorted], dtype=np.float64)
 
 
 def add_tracks(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX") -> list[int]:
@@ -640,12 +680,12 @@ def add_tracks(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX") 
             raise ValueError(f"{filepath}: frame {f.frame} has another image size or K than the imported poses")
     tracks = _tracks_of(frames, filepath)
     next_id = max(proxies(scene), default=0) + 1
-    all_frames = np.arange(min(records), max(records) + 1)
+    frame_range = (min(records), max(records))
     added = []
     for old_id, items in sorted(tracks.items()):
         new_id = next_id + len(added)
         items = [(f, replace(inst, track_id=new_id)) for f, inst in items]
-        _build_proxy(root, None, new_id, items, proxy_shape, lambda f: camera_T_world_cv(cam_obj, f), all_frames)
+        _build_proxy(root, None, new_id, items, proxy_shape, lambda f: camera_T_world_cv(cam_obj, f), frame_range)
         added.append(new_id)
     return added
 

@@ -31,7 +31,7 @@ VENDOR_DIR = "_lapose"
 #: Files and folders of the lapose package the add-on ships (relative to the package folder).
 VENDORED = ("categories.py", "geometry", "blender", "formats/atomic.py", "formats/schema_check.py", "formats/poses.py",
             "formats/poses_schema.json", "formats/world.py", "formats/world_schema.json",
-            "formats/png.py", "formats/nocs_dataset.py")
+            "formats/png.py", "formats/nocs_dataset.py", "formats/safe_pickle.py")
 #: Top-level imports allowed in shipped code (Blender's Python has the stdlib and numpy).
 ALLOWED_IMPORTS = {"bpy", "bpy_extras", "mathutils", "numpy", "addon_utils", "__future__"}
 STAGING_MARKER = ".lapose-staging"
@@ -181,21 +181,47 @@ def build_extension(out: str | os.PathLike, validate: bool = True) -> BuildResul
     return BuildResult(staging, zip_path, origin)
 
 
+#: Environment variables through which Blender finds its user folders (and the XDG caches it also writes).
+BLENDER_USER_VARIABLES: tuple[str, ...] = (
+    "BLENDER_USER_RESOURCES", "BLENDER_USER_CONFIG", "BLENDER_USER_SCRIPTS", "BLENDER_USER_EXTENSIONS",
+    "BLENDER_USER_DATAFILES", "XDG_CACHE_HOME")
+
+
+@contextlib.contextmanager
+def blender_user_folders(root: Path):
+    """Point Blender's user folders at sub-folders of ``root`` while the block runs, then restore them.
+
+    Blender reads these variables whenever it looks for a user folder (not only at ``import
+    bpy``), so this also works when bpy is already loaded.  Without it a headless save writes
+    the extensions cache (``extensions/.cache/compat.dat``) under ``~/.config/blender`` and
+    thumbnails under ``~/.cache``.  Variables the user set explicitly are left alone.
+    """
+    saved = {name: os.environ.get(name) for name in BLENDER_USER_VARIABLES}
+    for name in BLENDER_USER_VARIABLES:
+        if not saved[name]:
+            os.environ[name] = str(root / name.lower())
+    try:
+        yield root
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 @contextlib.contextmanager
 def addon_session():
     """The extension enabled in this process's Blender (``bpy``) on an empty scene; yields its module.
 
     The extension is staged in a temporary folder, enabled from a temporary local repository,
-    and disabled again (factory settings restored) on exit.  Blender's user folders point at
-    temporary directories unless ``BLENDER_USER_RESOURCES`` is set before the first ``import bpy``,
+    and disabled again (factory settings restored) on exit.  Blender's user folders (and the
+    thumbnail cache) point at the temporary folder for the duration (:func:`blender_user_folders`),
     so nothing outside the caller's outputs is written.
     """
     import tempfile
 
-    with tempfile.TemporaryDirectory(prefix="lapose-addon-") as tmp:
-        if "bpy" not in sys.modules:
-            os.environ.setdefault("BLENDER_USER_RESOURCES", os.path.join(tmp, "blender"))
-            os.environ.setdefault("XDG_CACHE_HOME", os.path.join(tmp, "cache"))
+    with tempfile.TemporaryDirectory(prefix="lapose-addon-") as tmp, blender_user_folders(Path(tmp) / "user"):
         import bpy  # noqa: PLC0415 - bpy on demand; it puts addon_utils on sys.path
         import addon_utils  # noqa: PLC0415
 

@@ -27,7 +27,10 @@ def run(args: argparse.Namespace) -> int:
     from lapose.evaluation.metrics import LAPOSE, MetricsConfig, evaluate_and_write, format_table
     from lapose.formats.nocs_results import convention_warnings, read_results
 
+    from lapose.formats.atomic import check_output_folder
+
     start = time.perf_counter()
+    check_output_folder(args.out, "--out")
     records = read_results(args.results)
     for message in convention_warnings(records):
         print(f"lapose metrics: warning: {message}", file=sys.stderr)

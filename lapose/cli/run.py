@@ -142,30 +142,32 @@ def add_run_options(p: argparse.ArgumentParser, batch: bool = False) -> None:
         p.set_defaults(detections=None, blend=False, resume=True)
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is now (in-process callers and tests swap it between runs)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
+
+
 def _setup_logging() -> None:
     logger = logging.getLogger("lapose")
     if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _StderrHandler(sys.stderr)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s", "%H:%M:%S"))
         logger.addHandler(handler)
         logger.setLevel(logging.INFO)
 
 
 def config_from_args(args: argparse.Namespace):
-    """Build a validated RunConfig from parsed arguments (raises ValueError on bad options)."""
+    """Build a RunConfig from parsed arguments (``run_pipeline`` validates it before any work)."""
     from pipeline.run.runner import RunConfig
     from pipeline.run.scale import parse_object_sizes, parse_track_sizes
 
-    if args.fov is not None and args.camera is not None:
-        raise ValueError("give either --camera or --fov, not both")
-    if args.smooth < 0:
-        raise ValueError(f"--smooth must be >= 0 frames, got {args.smooth}")
     from pipeline.detector.evaluate import DEFAULT_MIN_SCORE
 
     min_score = args.min_score if args.min_score is not None else (
         0.0 if args.detections or args.gt_masks else DEFAULT_MIN_SCORE)
-    if not 0.0 <= min_score <= 1.0:
-        raise ValueError(f"--min-score must be in [0, 1], got {min_score}")
     return RunConfig(
         input=args.input, out=args.out, checkpoint=args.ckpt, scale_checkpoint=args.scale_ckpt,
         detector=args.detector, detections=args.detections, gt_masks=args.gt_masks, camera=args.camera, fov=args.fov,
@@ -173,7 +175,8 @@ def config_from_args(args: argparse.Namespace):
         smooth_sigma=args.smooth, min_score=min_score, device=args.device, batch_size=args.batch_size,
         chunk_frames=args.chunk_frames, overlays=not args.no_overlays, video=not args.no_video,
         heatmap=args.heatmap, fps=args.fps, bop_scene_id=args.bop_scene_id, resume=args.resume,
-        overwrite=args.overwrite, progress=args.progress, fuse=args.fuse)
+        overwrite=args.overwrite, progress=args.progress, fuse=args.fuse,
+        blend=bool(getattr(args, "blend", False)))
 
 
 def _set_threads(threads: int | None) -> None:
@@ -223,10 +226,10 @@ def run_command(args: argparse.Namespace) -> int:
 
 def write_blend(out: str) -> str | None:
     """Save OUT/scene.blend with the add-on's AR-preview scene; a missing bpy is reported, not fatal."""
+    import importlib.util
+
     log = logging.getLogger("lapose.run")
-    try:
-        import bpy  # noqa: F401 - probe only
-    except ImportError:
+    if importlib.util.find_spec("bpy") is None:  # a probe that does not start Blender (user folders untouched)
         log.warning("bpy is not installed: skipping OUT/scene.blend (pip install bpy, or `lapose addon scene`)")
         return None
     from lapose.cli.addon import write_preview_scene

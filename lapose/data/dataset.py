@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import logging
 import os
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -33,6 +32,7 @@ import numpy as np
 
 from lapose.categories import category, is_symmetric
 from lapose.formats import nocs_dataset as nd
+from lapose.formats.safe_pickle import load_pickle
 from lapose.geometry.camera import CAMERA25, REAL275, Intrinsics
 
 from .augment import ColorAugConfig, color_augment, mask_boundary_noise
@@ -164,7 +164,7 @@ class NocsSource:
             path = prefix + "_label.pkl"
             try:
                 self.labels.append(nd.read_label(path))
-            except (FileNotFoundError, nd.NocsFormatError, pickle.UnpicklingError, EOFError) as exc:
+            except (FileNotFoundError, nd.NocsFormatError) as exc:
                 logger.warning("skipping %s: %s", prefix, exc)
                 self.labels.append(None)
 
@@ -178,8 +178,7 @@ class NocsSource:
         for name in names:
             path = folder / name
             if path.exists():
-                with open(path, "rb") as handle:
-                    data = pickle.load(handle)
+                data = load_pickle(path, "model points pickle")
                 points.update({str(k): np.asarray(v, np.float32).reshape(-1, 3) for k, v in data.items()})
         return points
 
@@ -187,8 +186,7 @@ class NocsSource:
         path = self.root / "mug_handle.pkl"
         if self.kind != "real" or not path.exists():
             return {}
-        with open(path, "rb") as handle:
-            return pickle.load(handle)
+        return load_pickle(path, "mug_handle.pkl")
 
     def handle_visible(self, image: int, row: int) -> bool:
         """Whether a mug's handle is visible (1 for every other category and for CAMERA mugs)."""

@@ -64,3 +64,22 @@ def atomic_write_json(path: str | os.PathLike, data: Any, *, indent: int | None 
     """Write ``data`` as JSON (with a trailing newline) atomically."""
     text = json.dumps(data, indent=indent, sort_keys=sort_keys, allow_nan=allow_nan) + "\n"
     return atomic_write_text(path, text)
+
+
+def check_output_folder(folder: str | os.PathLike, option: str = "--out") -> Path:
+    """Check, without creating anything, that ``folder`` is or can become a writable folder.
+
+    Raises ``NotADirectoryError`` when ``folder`` or one of its parents is a file and
+    ``PermissionError`` when the nearest existing folder is not writable, naming ``option``,
+    so a command fails before it does any work rather than when it first writes.
+    """
+    folder = Path(folder)
+    for parent in [folder, *folder.parents]:
+        if os.path.lexists(parent):
+            if not parent.is_dir():
+                raise NotADirectoryError(f"{option} {folder}: {parent} is a file, not a folder; "
+                                         f"choose another output folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise PermissionError(f"{option} {folder}: folder {parent} is not writable")
+            break
+    return folder

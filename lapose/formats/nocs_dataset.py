@@ -39,6 +39,7 @@ import numpy as np
 from ..geometry.camera import Intrinsics
 from ..geometry.nocs import decode_coord_png, encode_coord_png
 from .atomic import atomic_write_bytes, atomic_write_text
+from .safe_pickle import UnsafePickleError, load_pickle
 
 #: Per-image file suffixes, in the order they are usually written.
 SUFFIXES: tuple[str, ...] = ("_color.png", "_coord.png", "_mask.png", "_depth.png", "_meta.txt", "_label.pkl")
@@ -256,10 +257,13 @@ def write_label(path: str | os.PathLike, label: dict) -> None:
 def read_label(path: str | os.PathLike) -> dict:
     """Read a ``_label.pkl`` (ours or the official NOCS/SPD ones).
 
-    Label files are pickles: only read files you trust.
+    Read with the restricted unpickler of :mod:`.safe_pickle` (plain containers and numpy
+    arrays only), so a crafted label file cannot run code; :class:`NocsFormatError` names the file.
     """
-    with open(path, "rb") as handle:
-        label = pickle.load(handle)
+    try:
+        label = load_pickle(path, "NOCS _label.pkl")
+    except UnsafePickleError as exc:
+        raise NocsFormatError(str(exc)) from exc
     if not isinstance(label, dict):
         raise NocsFormatError(f"{path}: expected a dict, got {type(label).__name__}")
     check_label(label, os.fspath(path))
@@ -283,8 +287,10 @@ def read_mug_meta(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, float]
     """Read ``mug_meta.pkl``; a missing file gives an empty dict (no re-centring)."""
     if not os.path.exists(path):
         return {}
-    with open(path, "rb") as handle:
-        data = pickle.load(handle)
+    try:
+        data = load_pickle(path, "mug_meta.pkl")
+    except UnsafePickleError as exc:
+        raise NocsFormatError(str(exc)) from exc
     return {k: (np.asarray(v[0], dtype=np.float64).reshape(3), float(v[1])) for k, v in data.items()}
 
 

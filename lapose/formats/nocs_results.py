@@ -33,7 +33,6 @@ arrays/scalars, so a results file cannot run code.  Python-2 pickles (``cPickle`
 """
 from __future__ import annotations
 
-import io
 import os
 import pickle
 from pathlib import Path
@@ -42,6 +41,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from .atomic import atomic_write_bytes
+from .safe_pickle import UnsafePickleError, load_pickle
 
 #: Fields every record must have.
 REQUIRED_FIELDS: tuple[str, ...] = (
@@ -50,30 +50,8 @@ REQUIRED_FIELDS: tuple[str, ...] = (
 #: Highest valid NOCS class id (1-based; 0 is background and not allowed in a results record).
 _MAX_CLASS_ID = 6
 
-# (module, name) pairs the restricted unpickler may resolve: numpy arrays, dtypes and scalars
-# (numpy 1.x and 2.x module names, protocols 2-5) and a few harmless builtins.
-_ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset({
-    ("numpy", "ndarray"), ("numpy", "dtype"),
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
-    ("numpy._core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "scalar"),
-    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
-    ("_codecs", "encode"), ("collections", "OrderedDict"),
-    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"), ("builtins", "slice"),
-    ("builtins", "bytearray"),
-})
-
-
 class ResultsFormatError(ValueError):
     """A results file or record does not follow the NOCS results format (the message names file and field)."""
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _ALLOWED_GLOBALS:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(
-            f"refusing to load '{module}.{name}': a NOCS results pickle holds only dicts, lists, strings "
-            "and numpy arrays")
 
 
 def load_results_pickle(path: Path) -> Any:
@@ -82,15 +60,10 @@ def load_results_pickle(path: Path) -> Any:
     Python-2 pickles (the official files) are read with latin-1.  Raises
     :class:`ResultsFormatError` naming the file when it is not such a pickle.
     """
-    data = Path(path).read_bytes()
     try:
-        try:
-            return _RestrictedUnpickler(io.BytesIO(data)).load()
-        except UnicodeDecodeError:  # a Python-2 (cPickle) file with numpy arrays
-            return _RestrictedUnpickler(io.BytesIO(data), encoding="latin1").load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError,
-            ValueError) as exc:
-        raise ResultsFormatError(f"{path}: not a readable NOCS results pickle ({exc})") from exc
+        return load_pickle(path, "NOCS results pickle")
+    except UnsafePickleError as exc:
+        raise ResultsFormatError(str(exc)) from exc
 
 
 def _where(source: str, index: int | None) -> str:
@@ -254,6 +227,9 @@ def read_results(path: str | os.PathLike) -> list[dict]:
         items = _records_in(load_results_pickle(file), file)
         for i, item in enumerate(items):
             records.append(validate_record(item, str(file), i if len(items) > 1 or path.is_file() else None))
+    if not records:
+        raise ResultsFormatError(f"{path}: holds no results records (an empty list); expected one dict per image "
+                                 f"with {', '.join(REQUIRED_FIELDS)}")
     return records
 
 

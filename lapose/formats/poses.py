@@ -333,8 +333,13 @@ def iter_poses(path: str | os.PathLike) -> Iterator[FramePoses]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"poses file not found: {path}")
-    with open(path, "r", encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
+    with open(path, "rb") as fh:
+        for lineno, raw in enumerate(fh, 1):
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError:
+                raise PoseFormatError(f"{path}:{lineno}: not UTF-8 text (a binary file?); expected poses.jsonl, "
+                                      f"one JSON object per line") from None
             if line.strip():
                 yield loads_record(line, where=f"{path}:{lineno}")
 

@@ -32,6 +32,9 @@ class Intrinsics:
     height: int
 
     def __post_init__(self) -> None:
+        if not all(np.isfinite([self.fx, self.fy, self.cx, self.cy])):
+            raise ValueError(f"intrinsics must be finite numbers, got fx={self.fx}, fy={self.fy}, "
+                             f"cx={self.cx}, cy={self.cy}")
         if not (self.fx > 0 and self.fy > 0):
             raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if not (int(self.width) > 0 and int(self.height) > 0):

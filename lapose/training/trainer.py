@@ -313,7 +313,14 @@ class _Run:
         if cfg.resume:
             if not last.exists():
                 raise FileNotFoundError(f"--resume: {last} does not exist (no finished epoch to resume from)")
-            state = torch.load(last, map_location="cpu", weights_only=False)
+            try:  # weights only: a crafted last.pt cannot run code
+                state = torch.load(last, map_location="cpu", weights_only=True)
+            except Exception as exc:  # noqa: BLE001 - pickle/zip errors of a foreign or damaged file
+                raise ValueError(f"--resume: {last} is not a readable training checkpoint "
+                                 f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+            if not isinstance(state, dict) or not {"model", "optimizer", "torch_rng", "epoch_done"} <= set(state):
+                raise ValueError(f"--resume: {last} is not a lapose training checkpoint (missing model/optimizer "
+                                 f"state)")
             if state.get("kind") != self.kind:
                 raise ValueError(f"--resume: {last} is a {state.get('kind')!r} run, not {self.kind!r}")
             self.net.load_state_dict(state["model"])

@@ -77,6 +77,31 @@ class Detector:
         model, config, _ = load_detector_checkpoint(path, device)
         return cls(model, config, device, **kwargs)
 
+    def _working_image(self, image: np.ndarray) -> np.ndarray:
+        """The image the network sees: large frames are shrunk to twice its input size first.
+
+        Mask R-CNN resizes every image to ``min_size``/``max_size`` anyway, but it pastes each
+        candidate's soft mask at the *input* size: on a 12-megapixel frame that alone is
+        gigabytes.  Frames at most twice the network size pass unchanged (same results as
+        before); larger ones are area-averaged to twice that size and only the kept masks
+        are scaled back up (:meth:`_full_size_mask`).
+        """
+        import cv2
+
+        h, w = image.shape[:2]
+        scale = min(self.config.min_size / min(h, w), self.config.max_size / max(h, w))
+        if scale >= 0.5:
+            return image
+        size = (max(1, round(w * 2 * scale)), max(1, round(h * 2 * scale)))
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+    def _full_size_mask(self, soft: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """A soft mask of the working image, bilinearly scaled to the frame's (H, W) and thresholded."""
+        import cv2
+
+        return cv2.resize(soft.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR) \
+            >= self.mask_threshold
+
     def detect(self, images: Sequence[np.ndarray]):
         """Instances of each (H, W, 3) uint8 RGB image: list (per image) of ``InstanceDetection``."""
         import torch
@@ -86,9 +111,11 @@ class Detector:
         out = []
         with torch.no_grad():
             for start in range(0, len(images), self.batch_size):
+                chunk = images[start:start + self.batch_size]
+                small = [self._working_image(im) for im in chunk]
                 batch = [torch.as_tensor(np.ascontiguousarray(im), device=self.device).permute(2, 0, 1).float() / 255.0
-                         for im in images[start:start + self.batch_size]]
-                for res in self.model(batch):
+                         for im in small]
+                for res, full, im in zip(self.model(batch), chunk, small):
                     from torchvision.ops import nms
 
                     dets = []
@@ -97,7 +124,9 @@ class Detector:
                     if len(candidates):
                         kept = nms(res["boxes"][candidates], res["scores"][candidates], self.cross_class_nms_iou)
                         keep[candidates[kept]] = True
-                    masks = (res["masks"][keep, 0] >= self.mask_threshold).cpu().numpy()
+                    soft = res["masks"][keep, 0].cpu().numpy()
+                    masks = (self._full_size_mask(m, full.shape[:2]) for m in soft) if im is not full \
+                        else (soft >= self.mask_threshold)
                     for label, score, mask in zip(res["labels"][keep].tolist(), res["scores"][keep].tolist(), masks):
                         bbox = mask_to_bbox(mask)
                         if bbox is None or not 1 <= label <= 6:

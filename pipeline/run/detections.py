@@ -125,9 +125,16 @@ def polygons_to_mask(polygons: list, height: int, width: int) -> np.ndarray:
 
     canvas = np.zeros((height, width), dtype=np.uint8)
     for poly in polygons:
-        pts = np.asarray(poly, dtype=np.float64).reshape(-1, 2)
+        if not isinstance(poly, (list, tuple)) or any(isinstance(v, (bool, str)) or v is None for v in poly):
+            raise ValueError("each polygon must be a flat list of numbers [x1, y1, x2, y2, ...]")
+        pts = np.asarray(poly, dtype=np.float64)
+        if pts.ndim != 1 or pts.size % 2:
+            raise ValueError(f"polygon has {pts.size} coordinates; expected an even count [x1, y1, x2, y2, ...]")
+        pts = pts.reshape(-1, 2)
         if len(pts) < 3:
             raise ValueError(f"polygon with {len(pts)} points (need at least 3)")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("polygon has a NaN or infinite coordinate")
         cv2.fillPoly(canvas, [np.round(pts).astype(np.int32)], 1)
     return canvas.astype(bool)
 
@@ -181,6 +188,23 @@ def _numeric_lookup(frames: list[FrameRef]) -> dict[int, int]:
     return lookup
 
 
+def _integer(value: object, where: str, field_name: str) -> int:
+    """An integer field of a detections file (``3`` or ``3.0``), else an error naming the field."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            (isinstance(value, float) and not (np.isfinite(value) and value == int(value))):
+        raise DetectionsFormatError(f"{where}: '{field_name}' must be an integer, got {json.dumps(value)[:40]}")
+    return int(value)
+
+
+def _score(value: object, where: str) -> float:
+    """A detection score: a finite number in [0, 1]."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise DetectionsFormatError(f"{where}: 'score' must be a finite number in [0, 1], got {json.dumps(value)[:40]}")
+    if not 0.0 <= float(value) <= 1.0:
+        raise DetectionsFormatError(f"{where}: 'score' {value} is outside [0, 1]")
+    return float(value)
+
+
 def _check_instance(det: InstanceDetection, where: str) -> InstanceDetection:
     if not 1 <= det.class_id <= len(CATEGORIES):
         raise DetectionsFormatError(f"{where}: class id {det.class_id} is not a NOCS class id 1..{len(CATEGORIES)}")
@@ -225,7 +249,8 @@ def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
             if not isinstance(cat, dict) or "id" not in cat or "name" not in cat:
                 raise DetectionsFormatError(f"{path}: every category needs 'id' and 'name'")
             name = str(cat["name"]).lower()
-            class_of[int(cat["id"])] = CATEGORIES.index(name) + 1 if name in CATEGORIES else None
+            class_of[_integer(cat["id"], f"{path}: category {cat['name']!r}", "id")] = \
+                CATEGORIES.index(name) + 1 if name in CATEGORIES else None
 
     image_to_frame: dict[int, int] = {}
     image_sizes: dict[int, tuple[int, int]] = {}
@@ -235,22 +260,29 @@ def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
         for img in images:
             if not isinstance(img, dict) or "id" not in img or "file_name" not in img:
                 raise DetectionsFormatError(f"{path}: every image needs 'id' and 'file_name'")
+            if not isinstance(img["file_name"], str) or not img["file_name"]:
+                raise DetectionsFormatError(f"{path}: image {img['id']!r}: 'file_name' must be a non-empty string")
+            img_where = f"{path}: image {img['file_name']!r}"
+            image_id = _integer(img["id"], img_where, "id")
             base = os.path.basename(str(img["file_name"]))
             stem = os.path.splitext(base)[0]
             index = by_name.get(base, by_name.get(stem, by_name.get(re.sub(r"_color$", "", stem))))
             if index is None:
                 unmatched.append(base)
                 continue
-            image_to_frame[int(img["id"])] = index
+            image_to_frame[image_id] = index
             if "width" in img and "height" in img:
-                image_sizes[int(img["id"])] = (int(img["width"]), int(img["height"]))
+                w, h = (_integer(img[k], img_where, k) for k in ("width", "height"))
+                if w <= 0 or h <= 0:
+                    raise DetectionsFormatError(f"{img_where}: 'width' and 'height' must be positive, got {w}x{h}")
+                image_sizes[image_id] = (w, h)
         if images and not image_to_frame:
             raise DetectionsFormatError(f"{path}: none of its {len(images)} images matches an input frame by file "
                                         f"name (first: {unmatched[0]!r})")
     else:
         image_to_frame = _numeric_lookup(frames)
 
-    known_ids = {int(im["id"]) for im in images} if images is not None else set()
+    known_ids = {_integer(im["id"], path, "id") for im in images} if images is not None else set()
     per_frame: dict[int, list[tuple[dict, str]]] = {}
     skipped = 0
     declared_size = None
@@ -258,7 +290,7 @@ def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
         where = f"{path}: annotation {i}"
         if not isinstance(ann, dict) or "image_id" not in ann or "category_id" not in ann:
             raise DetectionsFormatError(f"{where} needs 'image_id' and 'category_id'")
-        cat_id = int(ann["category_id"])
+        cat_id = _integer(ann["category_id"], where, "category_id")
         if class_of is not None:
             if cat_id not in class_of:
                 raise DetectionsFormatError(f"{where}: category_id {cat_id} is not in 'categories'")
@@ -268,7 +300,7 @@ def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
                 continue
         else:
             class_id = cat_id
-        image_id = int(ann["image_id"])
+        image_id = _integer(ann["image_id"], where, "image_id")
         if image_id not in image_to_frame:
             if images is not None and image_id not in known_ids:
                 raise DetectionsFormatError(f"{where}: image_id {image_id} is not in 'images'")
@@ -282,7 +314,7 @@ def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
         if h is not None and mask.shape != (h, w):
             raise DetectionsFormatError(f"{where}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is {w}x{h}")
         declared_size = declared_size or (mask.shape[1], mask.shape[0])
-        score = float(ann.get("score", 1.0))
+        score = _score(ann.get("score", 1.0), where)
         _check_instance(InstanceDetection(class_id, np.zeros(4, np.int64), mask, score), where)
         entry = dict(ann, _class_id=class_id, _h=h, _w=w)
         per_frame.setdefault(image_to_frame[image_id], []).append((entry, where))
@@ -325,6 +357,11 @@ def _validate_nocs(result, where: str) -> int:
         raise DetectionsFormatError(f"{where}: pred_scores has {scores.size} entries for {n} instances")
     if masks.ndim != 3 or (n and masks.shape[2] != n):
         raise DetectionsFormatError(f"{where}: pred_masks has shape {masks.shape}, expected (H, W, {n})")
+    if not np.issubdtype(ids.dtype, np.number) or not np.all(np.isfinite(ids.astype(np.float64))) \
+            or np.any(ids.astype(np.float64) != np.round(ids.astype(np.float64))):
+        raise DetectionsFormatError(f"{where}: pred_class_ids must be integers 1..{len(CATEGORIES)}, got {ids.tolist()[:8]}")
+    if not np.issubdtype(scores.dtype, np.number) or not np.all(np.isfinite(scores.astype(np.float64))):
+        raise DetectionsFormatError(f"{where}: pred_scores must be finite numbers, got {scores.tolist()[:8]}")
     bad = [int(c) for c in ids if not 1 <= int(c) <= len(CATEGORIES)]
     if bad:
         raise DetectionsFormatError(f"{where}: pred_class_ids {bad} are not NOCS class ids 1..{len(CATEGORIES)}")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import logging
+import math
 import os
 import sys
 import time
@@ -38,8 +39,9 @@ from lapose.formats.world import WORLD_FILE, write_world
 from lapose.fusion import FusionConfig
 
 from .detections import DetectionSet, InstanceDetection, load_detections, load_gt_detections
-from .inputs import FrameReader, FrameReadError, FrameRef, frame_size, list_frames
-from .manifest import RunManifest, atomic_write_json, file_sha256, prepare_output
+from .inputs import (MAX_FRAME_PIXELS, FrameReader, FrameReadError, FrameRef, frame_key, frame_size, list_frames,
+                     video_truncation_warning)
+from .manifest import RunManifest, atomic_write_json, check_output, file_sha256, prepare_output
 from .scale import KnownSize, track_scale
 from .sfm import SfmConfig, SfmResult
 from .smoothing import smooth_track
@@ -117,6 +119,7 @@ class RunConfig:
     fuse: str = "auto"  # auto | on | off (see pipeline/run/fusion.py)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     sfm: SfmConfig = field(default_factory=SfmConfig)
+    blend: bool = False  # the caller saves OUT/scene.blend afterwards (listed as one of the run's outputs)
 
 
 @dataclass
@@ -137,6 +140,7 @@ class RunSummary:
     nothing_to_do: bool = False
     fusion: dict = field(default_factory=dict)
     fusion_text: str = ""
+    warnings: list[str] = field(default_factory=list)  # problems with the input that did not stop the run
 
     @property
     def objects_per_second(self) -> float:
@@ -152,6 +156,8 @@ class RunSummary:
                          f"total {self.seconds:.1f} s")
         if self.stage_seconds:
             lines.append("  stages: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.stage_seconds.items()))
+        for warning in self.warnings:
+            lines.append(f"  WARNING {warning}")
         for label, err in list(self.failed.items())[:20]:
             lines.append(f"  FAILED {label}: {err}")
         if len(self.failed) > 20:
@@ -264,15 +270,89 @@ def _load_frame_cache(path: Path, index: int) -> _Cached:
 
 
 # ---------------------------------------------------------------------------- setup
-def _first_frame_size(frames: list[FrameRef], reader: FrameReader) -> tuple[int, int]:
-    """Size of the first readable frame (a corrupt first frame must not stop the run)."""
+def _frame_sizes(frames: list[FrameRef]) -> dict[int, tuple[int, int]]:
+    """(width, height) of every frame whose header can be read (images: header only; a video: once).
+
+    A frame whose header cannot be read is left out (it is recorded as failed when decoded);
+    when none can be read, or a frame is too large to process, it is an error.
+    """
+    sizes: dict[int, tuple[int, int]] = {}
     errors = []
-    for ref in frames[: min(len(frames), 16)]:
-        try:
-            return frame_size(ref, reader)
-        except FrameReadError as exc:
-            errors.append(str(exc))
-    raise ValueError(f"none of the first {min(len(frames), 16)} frames can be read: {errors[0]}")
+    with FrameReader() as reader:
+        video_size = None
+        for ref in frames:
+            if ref.video_frame is not None and video_size is not None:
+                sizes[ref.index] = video_size
+                continue
+            try:
+                sizes[ref.index] = frame_size(ref, reader)
+            except FrameReadError as exc:
+                errors.append(str(exc))
+                continue
+            if ref.video_frame is not None:
+                video_size = sizes[ref.index]
+            w, h = sizes[ref.index]
+            if w * h > MAX_FRAME_PIXELS:
+                raise ValueError(f"frame {ref.label} is {w}x{h} ({w * h / 1e6:.0f} megapixels); frames above "
+                                 f"{MAX_FRAME_PIXELS / 1e6:.0f} megapixels are refused (memory): downscale the "
+                                 f"footage and its camera file first")
+    if not sizes:
+        raise ValueError(f"none of the {len(frames)} frames can be read: {errors[0]}")
+    return sizes
+
+
+def validate_options(cfg: RunConfig) -> None:
+    """Reject option values that make no sense (NaN, infinities, out of range), naming the option."""
+    def finite(value: float | None, option: str) -> None:
+        if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)):
+            raise ValueError(f"{option} must be a finite number, got {value!r}")
+
+    finite(cfg.smooth_sigma, "--smooth")
+    if cfg.smooth_sigma < 0:
+        raise ValueError(f"--smooth must be >= 0 frames, got {cfg.smooth_sigma}")
+    finite(cfg.fps, "--fps")
+    if cfg.fps is not None and not 0 < cfg.fps <= 1000:
+        raise ValueError(f"--fps must be in (0, 1000] frames per second, got {cfg.fps}")
+    finite(cfg.fov, "--fov")
+    if cfg.fov is not None and not 0 < cfg.fov < 180:
+        raise ValueError(f"--fov must be a horizontal field of view in (0, 180) degrees, got {cfg.fov}")
+    finite(cfg.min_score, "--min-score")
+    if not 0.0 <= cfg.min_score <= 1.0:
+        raise ValueError(f"--min-score must be in [0, 1], got {cfg.min_score}")
+    if cfg.chunk_frames < 1 or cfg.batch_size < 1:
+        raise ValueError("--chunk-frames and --batch-size must be at least 1")
+    if cfg.bop_scene_id < 0:
+        raise ValueError(f"--bop-scene-id must be >= 0, got {cfg.bop_scene_id}")
+    if cfg.progress not in ("auto", "bar", "log", "none"):
+        raise ValueError(f"--progress must be one of auto, bar, log, none, got {cfg.progress!r}")
+    if cfg.resume and cfg.overwrite:
+        raise ValueError("give either --resume or --overwrite, not both")
+    if cfg.camera is not None and cfg.fov is not None:
+        raise ValueError("give either --camera or --fov, not both")
+    if sum([cfg.detections is not None, cfg.detector is not None, cfg.gt_masks]) > 1:
+        raise ValueError("give only one of --detections, --detector and --gt-masks")
+    if not cfg.out:
+        raise ValueError("--out is required (the folder that receives every output)")
+
+
+def planned_outputs(cfg: RunConfig, frames: list[FrameRef]) -> list[str]:
+    """Every file (relative to OUT) a run of ``frames`` with ``cfg`` may write: the manifest's ownership list."""
+    paths = ["manifest.json", "poses.jsonl", "summary.json", "exports/bop_results.csv",
+             "exports/bop_results_bop19.csv"]
+    for ref in frames:
+        paths.append(_cache_path(Path(), ref.index).as_posix())
+        paths.append(f"exports/nocs/results_{ref.name}.pkl")
+        if cfg.overlays:
+            paths.append(f"overlays/{ref.name}.png")
+            if cfg.heatmap:
+                paths.append(f"heatmaps/{ref.name}.png")
+    if cfg.overlays and cfg.video:
+        paths.append("overlay.mp4")
+    if cfg.blend:
+        paths += ["scene.blend", "scene.blend1"]
+    if cfg.fuse != "off":  # sequence fusion: the world and the cached camera path (COLMAP's scratch files go)
+        paths += [WORLD_FILE, "cache/sfm/sfm.json"]
+    return sorted(set(paths))
 
 
 def resolve_checkpoint(path: str | None, defaults: tuple[Path, ...], what: str, help_text: str) -> str:
@@ -302,11 +382,17 @@ def load_estimator(checkpoint: str, scale_checkpoint: str | None, device: str, b
                          f"({type(exc).__name__}: {str(exc)[:200]})") from exc
 
 
-def load_detector(checkpoint: str, device: str) -> InstanceDetector:
+def load_detector(checkpoint: str, device: str, min_score: float = 0.0) -> InstanceDetector:
+    """The built-in detector; candidates below ``min_score`` are dropped inside it (fewer full-size masks).
+
+    Greedy NMS decides a box only from higher-scored ones, so dropping low scores early
+    changes nothing above ``min_score``.
+    """
     from pipeline.detector import Detector
 
     try:
-        return Detector.from_checkpoint(checkpoint, device=device)
+        return Detector.from_checkpoint(checkpoint, device=device,
+                                        score_threshold=max(Detector.score_threshold, float(min_score)))
     except (FileNotFoundError, ValueError) as exc:
         raise ValueError(f"cannot use detector checkpoint {checkpoint!r}: {exc}") from exc
     except Exception as exc:
@@ -328,7 +414,7 @@ class PreparedRun:
 
     config: RunConfig
     frames: list[FrameRef]
-    frame_size: tuple[int, int]
+    frame_size: tuple[int, int]  # of the first readable frame
     camera: CameraModel
     detections: DetectionSet | None
     checkpoint: str
@@ -336,20 +422,42 @@ class PreparedRun:
     detector_checkpoint: str | None
     inference: dict
     post: dict
+    outputs: list[str] = field(default_factory=list)
+    frame_sizes: dict[int, tuple[int, int]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _check_frame_cameras(camera: CameraModel, frames: list[FrameRef], sizes: dict[int, tuple[int, int]]) -> None:
+    """Every frame has intrinsics for its own size (mixed sizes: a fixed K fits only its size)."""
+    for ref in frames:
+        if ref.index not in sizes:
+            continue
+        intr = camera.for_frame(ref.name, ref.index, sizes[ref.index])
+        try:
+            check_size(intr, sizes[ref.index], camera.source)
+        except ValueError as exc:
+            raise ValueError(f"frame {ref.label}: {exc}") from None
 
 
 def prepare_run(cfg: RunConfig) -> PreparedRun:
-    """Check every input of ``cfg`` and resolve defaults; raises before any output is written."""
-    if sum([cfg.detections is not None, cfg.detector is not None, cfg.gt_masks]) > 1:
-        raise ValueError("give only one of --detections, --detector and --gt-masks")
-    if cfg.chunk_frames < 1 or cfg.batch_size < 1:
-        raise ValueError("--chunk-frames and --batch-size must be at least 1")
+    """Check every input of ``cfg`` and resolve defaults; raises before any output is written.
+
+    Checked here: options, the output folder (see :func:`.manifest.check_output`), every
+    frame's header and camera, the detections or checkpoints.
+    """
+    validate_options(cfg)
     if cfg.fuse not in fusion.FUSE_MODES:
         raise ValueError(f"--fuse must be one of {', '.join(fusion.FUSE_MODES)}, got {cfg.fuse!r}")
     frames = list_frames(cfg.input)
-    with FrameReader() as reader:
-        size = _first_frame_size(frames, reader)
+    outputs = planned_outputs(cfg, frames)
+    check_output(cfg.out, outputs, cfg.resume, cfg.overwrite)
+    warnings = [w for w in (video_truncation_warning(frames),) if w]
+    for warning in warnings:
+        LOG.warning("%s", warning)
+    sizes = _frame_sizes(frames)
+    size = sizes[min(sizes)]
     camera = resolve_camera(cfg.camera, cfg.fov, cfg.input, size)
+    _check_frame_cameras(camera, frames, sizes)
     detections = None
     detector_ckpt = None
     if cfg.gt_masks:
@@ -373,7 +481,6 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         scale_checkpoint = next((str(p) for p in DEFAULT_SCALE_CHECKPOINTS if p.is_file()), None)
     inference = {
         "input": os.path.abspath(cfg.input) if "*" not in cfg.input else cfg.input,
-        "frames": len(frames),
         "camera": camera.to_dict(),
         "detections": None if cfg.detections is None else {"path": os.path.abspath(cfg.detections),
                                                             "sha256": file_sha256(cfg.detections)},
@@ -397,7 +504,7 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
         "fuse": cfg.fuse, "fusion": asdict(cfg.fusion), "sfm": asdict(cfg.sfm),
     }
     return PreparedRun(cfg, frames, size, camera, detections, checkpoint, scale_checkpoint, detector_ckpt,
-                       inference, post)
+                       inference, post, outputs, sizes, warnings)
 
 
 @dataclass
@@ -436,7 +543,7 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
     if estimator is None:
         estimator = load_estimator(prep.checkpoint, prep.scale_checkpoint, cfg.device, cfg.batch_size)
     if prep.detections is None and detector is None:
-        detector = load_detector(prep.detector_checkpoint, cfg.device)
+        detector = load_detector(prep.detector_checkpoint, cfg.device, candidate_floor(cfg))
     run = open_run(prep, t_start)
     if run.summary.nothing_to_do:
         return run.summary
@@ -474,16 +581,17 @@ def open_run(prep: PreparedRun, t_start: float | None = None) -> OpenRun:
     the chunks still to infer.  ``summary.nothing_to_do`` is set when a resumed run is already complete."""
     cfg = prep.config
     out = Path(cfg.out)
-    frame_inputs = [{"index": r.index, "image": r.label} for r in prep.frames]
+    frame_inputs = [{"index": r.index, "image": r.label, "key": frame_key(r)} for r in prep.frames]
     manifest, resumed = prepare_output(out, prep.inference, prep.post, frame_inputs, __version__,
-                                       cfg.resume, cfg.overwrite)
-    summary = RunSummary(out=str(out), frames=len(prep.frames))
+                                       cfg.resume, cfg.overwrite, outputs=prep.outputs)
+    summary = RunSummary(out=str(out), frames=len(prep.frames), warnings=list(prep.warnings))
     stage = {"decode": 0.0, "detect": 0.0, "pose": 0.0, "write": 0.0}
 
     chunk = cfg.chunk_frames
     chunks = [prep.frames[i:i + chunk] for i in range(0, len(prep.frames), chunk)]
-    todo = [(k, [r for r in c if not manifest.is_done(r.index)]) for k, c in enumerate(chunks)]
-    todo = [(k, c) for k, c in todo if c]
+    # A chunk with any frame not done (unfinished, failed, or its file changed) is redone whole: the
+    # model sees the same batches as in an uninterrupted run, so the numbers are the same.
+    todo = [(k, c) for k, c in enumerate(chunks) if not all(manifest.is_done(r.index) for r in c)]
     run = OpenRun(prep, manifest, out, summary, todo, resumed, stage,
                   time.perf_counter() if t_start is None else t_start)
     if resumed and not todo and manifest.data.get("status", "").startswith("complete") \
@@ -574,7 +682,7 @@ def _process_chunk(prep: PreparedRun, refs: list[FrameRef], reader: FrameReader,
         t0 = time.perf_counter()
         try:
             rgb = reader.read(ref)
-            intr = prep.camera.for_frame(ref.name, ref.index)
+            intr = prep.camera.for_frame(ref.name, ref.index, (rgb.shape[1], rgb.shape[0]))
             check_size(intr, (rgb.shape[1], rgb.shape[0]), prep.camera.source)
         except (FrameReadError, ValueError) as exc:
             manifest.mark_failed(ref.index, str(exc))
@@ -758,7 +866,7 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
         image = _rel_image(ref, out)
         if ref.index not in cached:
             try:
-                intr = prep.camera.for_frame(ref.name, ref.index)
+                intr = prep.camera.for_frame(ref.name, ref.index, prep.frame_sizes.get(ref.index, prep.frame_size))
                 K, w, h = intr.K, intr.width, intr.height
             except ValueError:
                 K, (w, h) = np.eye(3), prep.frame_size

@@ -29,7 +29,7 @@ def test_bop_camera_and_scene_camera(tmp_path):
     assert cam.for_frame("000002", 1).fx == 600.0 and cam.for_frame("000001", 0).fx == pytest.approx(572.4)
     with pytest.raises(ValueError, match="no cam_K for image id 7"):
         cam.for_frame("000007", 2)
-    with pytest.raises(ValueError, match="outside the 160x120 frames"):
+    with pytest.raises(ValueError, match="outside the 160x120 image"):
         load_camera_file(str(scene), (160, 120))
 
 
