@@ -396,9 +396,10 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             # Object models as the generator writes them (obj_models/synth_<split>.pkl, mug_meta.pkl).
             models_path = root / "obj_models" / f"synth_{split}.pkl"
             merged = {}
-            if models_path.exists():
-                with open(models_path, "rb") as fh:
-                    merged = pickle.load(fh)
+            if models_path.exists():  # restricted unpickler: the dataset folder may come from anyone
+                from ._lapose.formats.safe_pickle import load_pickle
+
+                merged = load_pickle(models_path, "model points pickle")
             merged.update(models)
             layout.atomic_write_bytes(models_path, pickle.dumps(dict(sorted(merged.items())),
                                                                 protocol=layout.PICKLE_PROTOCOL))

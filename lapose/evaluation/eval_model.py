@@ -201,6 +201,13 @@ def evaluate_model(config: EvalConfig) -> dict:
     from lapose.model.checkpoint import load_checkpoint, load_scale_checkpoint
     from lapose.device import resolve_device
 
+    from lapose.formats.atomic import check_output_folder
+
+    check_output_folder(config.out, "--out")  # before the model loads: a bad --out is a user error, not a late crash
+    if not Path(config.data).is_dir():
+        raise FileNotFoundError(f"--data {config.data!r} is not a folder (expected a NOCS-layout dataset root)")
+    if not Path(config.ckpt).is_file():
+        raise FileNotFoundError(f"--ckpt {config.ckpt!r} does not exist")
     device = resolve_device(config.device)
     loaded = load_checkpoint(config.ckpt, device=device)
     model = loaded.model.eval()
@@ -210,7 +217,6 @@ def evaluate_model(config: EvalConfig) -> dict:
         logger.warning("no scale net: metric poses use the category mean diagonal (the normalised metrics are "
                        "unaffected)")
     out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
     source = NocsSource(SourceSpec(root=config.data, split=config.split, frame_size=config.frame_size))
     sample_cfg = SampleConfig.for_model(model.config, train=False, augment=False,
                                         scale_size=scale_net.cfg.img_size if scale_net is not None else None)
@@ -220,6 +226,7 @@ def evaluate_model(config: EvalConfig) -> dict:
         if not dets:
             raise ValueError(f"no detection record of {config.detections} matches an image of {config.data} "
                              "(matched on the image_path suffix, e.g. test/00000/0000)")
+    out.mkdir(parents=True, exist_ok=True)
     stream = "conv" if model.config.uses_conv else "dino"
     pnp_cfg = PnPConfig()
     records, baseline_records, vis_items = [], [], []

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import glob
 import os
-import pickle
 import sys
 
 import numpy as np
 
 from lapose.formats import nocs_dataset as nd
+from lapose.formats.safe_pickle import UnsafePickleError, load_pickle
 from lapose.geometry.boxes import mask_to_bbox
 from lapose.geometry.camera import Intrinsics, depth_to_points
 
@@ -75,9 +75,8 @@ def _model_points(root: str) -> dict[str, np.ndarray]:
         if os.path.basename(path) == "mug_meta.pkl":
             continue
         try:
-            with open(path, "rb") as handle:
-                data = pickle.load(handle)
-        except (OSError, pickle.UnpicklingError, EOFError):
+            data = load_pickle(path, "model points pickle")  # restricted: a crafted file cannot run code
+        except (OSError, UnsafePickleError):
             continue
         if isinstance(data, dict):
             points.update({k: np.asarray(v) for k, v in data.items() if np.ndim(v) == 2})

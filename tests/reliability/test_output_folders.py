@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from reliability_kit import assert_clear_error, assert_untouched, run_cli
+from reliability_kit import assert_clear_error, assert_untouched, copy_workspace, run_cli
 
 
 def run_args(ws: Path, ckpt: str, out: Path, *extra) -> list:
@@ -53,11 +53,22 @@ def test_foreign_output_folder_is_refused_untouched(case_id, setup, extra, needl
     assert_untouched(before, hashes(ws))
 
 
+@pytest.fixture(scope="module")
+def finished_template(workspace_template, tiny_ckpt, tmp_path_factory):
+    """A workspace with a complete run in out/ (tiny model, 6 frames, overlays on), made once per module."""
+    from lapose.cli.main import main
+
+    ws = copy_workspace(workspace_template, tmp_path_factory.mktemp("finished") / "ws")
+    assert main([str(a) for a in run_args(ws, tiny_ckpt, ws / "out")]) == 0
+    return ws
+
+
 @pytest.fixture()
-def finished_run(ws, tiny_ckpt, capsys):
-    """A complete run in ws/out (tiny model, 6 frames, overlays on)."""
-    rc, _, err = run_cli(run_args(ws, tiny_ckpt, ws / "out"), capsys)
-    assert rc == 0, err
+def finished_run(ws, finished_template):
+    """A copy of the finished run in this test's ws/out (its manifest names the template's input path)."""
+    import shutil
+
+    shutil.copytree(finished_template / "out", ws / "out")
     return ws / "out"
 
 
@@ -99,7 +110,7 @@ def test_error_resume_with_another_model(finished_run, ws, tiny_ckpt, hashes, ca
     args = run_args(ws, tiny_ckpt, finished_run, "--resume")
     args[args.index("--ckpt") + 1] = other
     rc, _, err = run_cli(args, capsys)
-    assert_clear_error(rc, err, "cannot resume", "model.path", "model.sha256")
+    assert_clear_error(rc, err, "cannot resume", "model.path", "model.sha256")  # (and the copied input path)
     assert_untouched(before, hashes(ws))
 
 
@@ -119,7 +130,10 @@ def test_result_overwrite_removes_only_what_the_manifest_lists(finished_run, ws,
     assert_untouched({p: h for p, h in before.items() if not p.startswith("out/")}, hashes(ws), ("out/",))
 
 
-def test_result_resume_of_a_finished_run_does_nothing(finished_run, ws, tiny_ckpt, hashes, capsys):
+def test_result_resume_of_a_finished_run_does_nothing(ws, tiny_ckpt, hashes, capsys):
+    finished_run = ws / "out"
+    rc, _, err = run_cli(run_args(ws, tiny_ckpt, finished_run), capsys)
+    assert rc == 0, err
     before = hashes(ws)
     rc, out, err = run_cli(run_args(ws, tiny_ckpt, finished_run, "--resume"), capsys)
     assert rc == 0 and "Traceback" not in err

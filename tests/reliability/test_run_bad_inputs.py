@@ -220,7 +220,7 @@ def test_bad_run_input_is_a_clear_error_before_any_work(case_id, setup, needles,
     assert_untouched(before, hashes(ws))
 
 
-def test_frame_too_large_is_refused_up_front(ws, tiny_ckpt, hashes, capsys, monkeypatch):
+def test_error_frame_too_large_is_refused_up_front(ws, tiny_ckpt, hashes, capsys, monkeypatch):
     from pipeline.run import runner
 
     monkeypatch.setattr(runner, "MAX_FRAME_PIXELS", 100 * 100)  # the 160x120 frames stand for a huge one
@@ -231,7 +231,7 @@ def test_frame_too_large_is_refused_up_front(ws, tiny_ckpt, hashes, capsys, monk
     assert_untouched(before, hashes(ws))
 
 
-def test_mixed_frame_sizes_with_one_camera_file_name_the_frame(ws, tiny_ckpt, hashes, capsys):
+def test_error_mixed_frame_sizes_with_one_camera_file_name_the_frame(ws, tiny_ckpt, hashes, capsys):
     from reliability_kit import frame_image
 
     write_png(ws / "seq" / "000003.png", np.ascontiguousarray(np.resize(frame_image(3), (240, 320, 3))))
