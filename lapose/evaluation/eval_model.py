@@ -206,8 +206,6 @@ def evaluate_model(config: EvalConfig) -> dict:
     check_output_folder(config.out, "--out")  # before the model loads: a bad --out is a user error, not a late crash
     if not Path(config.data).is_dir():
         raise FileNotFoundError(f"--data {config.data!r} is not a folder (expected a NOCS-layout dataset root)")
-    if not Path(config.ckpt).is_file():
-        raise FileNotFoundError(f"--ckpt {config.ckpt!r} does not exist")
     device = resolve_device(config.device)
     loaded = load_checkpoint(config.ckpt, device=device)
     model = loaded.model.eval()

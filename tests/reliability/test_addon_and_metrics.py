@@ -155,7 +155,7 @@ EVAL = [
     ("eval-data-missing", lambda d, c: ["--ckpt", c, "--data", d / "nope", "--out", d / "e"],
      ["--data", "nope", "is not a folder"]),
     ("eval-ckpt-missing", lambda d, c: ["--ckpt", d / "nope.pt", "--data", SAMPLE, "--out", d / "e"],
-     ["nope.pt", "does not exist"]),
+     ["nope.pt", "not found"]),
     ("eval-limit-zero", lambda d, c: ["--ckpt", c, "--data", SAMPLE, "--out", d / "e", "--limit", "0"],
      ["--limit must be >= 1"]),
     ("eval-detections-missing", lambda d, c: ["--ckpt", c, "--data", SAMPLE, "--out", d / "e", "--detections",
