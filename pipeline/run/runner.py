@@ -385,8 +385,8 @@ def load_estimator(checkpoint: str, scale_checkpoint: str | None, device: str, b
 def load_detector(checkpoint: str, device: str, min_score: float = 0.0) -> InstanceDetector:
     """The built-in detector; candidates below ``min_score`` are dropped inside it (fewer full-size masks).
 
-    Greedy NMS decides a box only from higher-scored ones, so dropping low scores early
-    changes nothing above ``min_score``.
+    Pass the least score the run uses (:func:`candidate_floor`).  Greedy NMS decides a box
+    only from higher-scored ones, so dropping low scores early changes nothing above it.
     """
     from pipeline.detector import Detector
 
