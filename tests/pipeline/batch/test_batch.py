@@ -238,8 +238,9 @@ def test_ray_matches_local_despite_a_killed_worker(ray_run, local_run):
         assert (ray_run["out"] / name / "poses.jsonl").read_bytes() == \
             (local_run["out"] / name / "poses.jsonl").read_bytes()
     assert json.loads((ray_run["out"] / "batch.json").read_text())["workers"] == 2
-    # a was half-finished: only its two forgotten frames were inferred again
-    assert json.loads((ray_run["out"] / "a" / "summary.json").read_text())["processed_frames"] == 2
+    # a was half-finished: its forgotten frames 0 and 3 lie in both chunks (of 2), and a chunk with a frame
+    # to redo is redone whole (the same batches as an uninterrupted run), so 4 frames were inferred again
+    assert json.loads((ray_run["out"] / "a" / "summary.json").read_text())["processed_frames"] == 4
 
 
 @pytest.mark.slow
