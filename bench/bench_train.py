@@ -109,6 +109,28 @@ def main(argv: list[str] | None = None) -> int:
         med, med_cpu = statistics.median(rates[name]), statistics.median(cpu_rates[name])
         print(f"{name:10s} wall {med:6.2f} samples/s (min {min(rates[name]):.2f}, max {max(rates[name]):.2f}) "
               f"x{med / ref:.2f} | {med_cpu:6.2f} samples per CPU-s x{med_cpu / ref_cpu:.2f}  vs {variants[0]}")
+
+    # Inference: the one inference core (forward_poses, decoding in fp32), no gradients, interleaved.
+    from lapose.model.inference import forward_poses
+
+    infer = {k: v for k, v in batches[0].items()}
+    base.eval()
+    precisions = [p for p in ("fp32", "bf16")]
+    with torch.no_grad():
+        for p in precisions:
+            forward_poses(base, None, infer, p)
+        infer_rates: dict[str, list[float]] = {p: [] for p in precisions}
+        for _ in range(args.rounds):
+            for p in precisions:
+                t = time.perf_counter()
+                for _ in range(args.steps):
+                    forward_poses(base, None, infer, p)
+                infer_rates[p].append(args.steps * args.batch_size / (time.perf_counter() - t))
+    ref_inf = statistics.median(infer_rates["fp32"])
+    for p in precisions:
+        med = statistics.median(infer_rates[p])
+        print(f"inference {p:5s} wall {med:6.1f} objects/s (min {min(infer_rates[p]):.1f}, "
+              f"max {max(infer_rates[p]):.1f}) x{med / ref_inf:.2f} vs fp32")
     return 0
 
 

@@ -63,8 +63,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="re-read the list files every epoch (train while the generator is still adding images)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="forward-pass precision: bf16 autocast (losses and pose decoding stay fp32) or fp32")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="forward-pass precision: auto (bf16 where the CPU has AMX/AVX-512-BF16 or the GPU "
+                        "supports it, else fp32), bf16 autocast (losses and pose decoding stay fp32) or fp32")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

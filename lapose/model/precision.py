@@ -25,6 +25,28 @@ def check_precision(precision: str) -> str:
     return precision
 
 
+def has_fast_bf16(device: torch.device | str) -> bool:
+    """Whether ``device`` runs bf16 matmuls natively: a CUDA GPU with bf16 support, or a CPU
+    whose flags (``/proc/cpuinfo``) include AMX-BF16 or AVX-512-BF16.  Elsewhere bf16 is
+    emulated and slower than fp32."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    try:
+        with open("/proc/cpuinfo") as handle:
+            flags = set(next((line for line in handle if line.startswith("flags")), "").split())
+    except OSError:
+        return False
+    return bool({"amx_bf16", "avx512_bf16"} & flags)
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> str:
+    """``auto`` → ``bf16`` where :func:`has_fast_bf16`, else ``fp32``; other values are checked."""
+    if precision == "auto":
+        return "bf16" if has_fast_bf16(device) else "fp32"
+    return check_precision(precision)
+
+
 def forward_context(device: torch.device | str, precision: str):
     """Context manager for the network forward: bf16 autocast on ``device``, or nothing for fp32."""
     check_precision(precision)

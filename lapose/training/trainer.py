@@ -77,8 +77,8 @@ class TrainConfig:
     dino_weights: str | None = None
     conv_weights: str | None = None
     augment: bool = True
-    #: Forward-pass precision: ``fp32`` or ``bf16`` autocast (losses and pose decoding stay fp32;
-    #: :mod:`lapose.model.precision`).
+    #: Forward-pass precision: ``fp32``, ``bf16`` autocast (losses and pose decoding stay fp32;
+    #: :mod:`lapose.model.precision`) or ``auto`` (bf16 where the device runs it natively).
     precision: str = "fp32"
     #: Keep the DataLoader worker processes alive across epochs (no re-spawn per epoch).
     persistent_workers: bool = True
@@ -254,9 +254,11 @@ class _Run:
             raise ValueError(f"batch_size must be >= 2 (BatchNorm in the size head), got {config.batch_size}")
         if config.epochs < 1:
             raise ValueError(f"epochs must be >= 1, got {config.epochs}")
-        from lapose.model.precision import check_precision
+        from lapose.model.precision import resolve_precision
 
-        check_precision(config.precision)
+        #: The precision the steps run at (``auto`` resolved for this run's device).
+        self.precision = resolve_precision(config.precision, resolve_device(config.device))
+        logger.info("training precision: %s", self.precision)
         self.out = Path(config.out)
         self.device = resolve_device(config.device)
         self.sample_config = sample
@@ -358,7 +360,7 @@ class _Run:
                     factor = lr_factor(step, self.total_steps, cfg.optim)
                     for group in self.optimizer.param_groups:
                         group["lr"] = cfg.optim.lr * factor
-                    terms = self.loss_fn(self.net, batch, cfg.precision)
+                    terms = self.loss_fn(self.net, batch, self.precision)
                     loss = terms["total"]
                     if not torch.isfinite(loss):
                         raise FloatingPointError(f"non-finite loss at step {step}: {float(loss)}")
@@ -397,7 +399,7 @@ class _Run:
     def _eval_losses(self, batch: dict) -> dict:
         self.net.eval()
         try:
-            return {k: float(v) for k, v in self.loss_fn(self.net, batch, self.config.precision).items()
+            return {k: float(v) for k, v in self.loss_fn(self.net, batch, self.precision).items()
                     if k in self.terms}
         finally:
             self.net.train()
@@ -488,7 +490,7 @@ def train_scale(config: TrainConfig, image_size: int | None = None) -> TrainResu
 
 
 def _provenance(config: TrainConfig, run: _Run) -> dict:
-    return {"train_config": config.to_dict(), "steps": run.total_steps, "instances": len(run.dataset),
+    return {"train_config": config.to_dict(), "precision": run.precision, "steps": run.total_steps, "instances": len(run.dataset),
             "source_instances": run.dataset.source_lengths, "instances_by_epoch": run.instances_seen_by_epoch}
 
 

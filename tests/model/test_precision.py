@@ -59,3 +59,15 @@ def test_pose_confidence_is_monotone_and_half_at_sigma0():
     assert conf[0] == pytest.approx(0.5) and conf[1] == pytest.approx(1.0) and 0 < conf[2] < conf[0]
     two = pose_confidence(torch.tensor([[0.01, 0.03]]))
     assert float(two) == pytest.approx(1 / (1 + np.sqrt(0.02) / CONFIDENCE_SIGMA))
+
+
+def test_auto_precision_resolves_by_the_device(monkeypatch):
+    from lapose.model import precision as mod
+
+    monkeypatch.setattr(mod, "has_fast_bf16", lambda device: True)
+    assert mod.resolve_precision("auto", "cpu") == "bf16"
+    monkeypatch.setattr(mod, "has_fast_bf16", lambda device: False)
+    assert mod.resolve_precision("auto", "cpu") == "fp32"
+    assert mod.resolve_precision("fp32", "cpu") == "fp32"
+    with pytest.raises(ValueError, match="precision must be one of"):
+        mod.resolve_precision("fp8", "cpu")
