@@ -71,10 +71,8 @@ def test_tiny_training_drives_the_loss_down(tmp_path):
     assert summary["steps"] == 20 and summary["samples_per_second"] > 0
 
 
-def test_resume_after_kill_reproduces_the_uninterrupted_run(tmp_path, monkeypatch):
-    ref = train(_config(tmp_path / "ref"))
-    ref_state = load_checkpoint(ref.final).model.state_dict()
-
+def _kill_after_first_epoch(monkeypatch):
+    """Make the next run die (KeyboardInterrupt) right after its first epoch's checkpoint."""
     real_save = trainer_mod.atomic_torch_save
     calls = {"n": 0}
 
@@ -85,6 +83,14 @@ def test_resume_after_kill_reproduces_the_uninterrupted_run(tmp_path, monkeypatc
             raise KeyboardInterrupt("simulated kill after epoch 1")
 
     monkeypatch.setattr(trainer_mod, "atomic_torch_save", save_then_die)
+    return real_save
+
+
+def test_resume_after_kill_reproduces_the_uninterrupted_run(tmp_path, monkeypatch):
+    ref = train(_config(tmp_path / "ref"))
+    ref_state = load_checkpoint(ref.final).model.state_dict()
+
+    _kill_after_first_epoch(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         train(_config(tmp_path / "killed"))
     assert not (tmp_path / "killed" / "model.pt").exists()
@@ -143,16 +149,7 @@ def test_cli_train_and_train_scale(tmp_path, capsys):
 def test_bf16_training_runs_resumes_identically_and_keeps_losses_fp32(tmp_path, monkeypatch):
     ref = train(_config(tmp_path / "ref", precision="bf16"))
     assert np.isfinite(ref.last_losses["total"])
-    real_save = trainer_mod.atomic_torch_save
-    calls = {"n": 0}
-
-    def save_then_die(obj, path):
-        real_save(obj, path)
-        calls["n"] += 1
-        if calls["n"] == 1:
-            raise KeyboardInterrupt("simulated kill after epoch 1")
-
-    monkeypatch.setattr(trainer_mod, "atomic_torch_save", save_then_die)
+    real_save = _kill_after_first_epoch(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         train(_config(tmp_path / "killed", precision="bf16"))
     monkeypatch.setattr(trainer_mod, "atomic_torch_save", real_save)
