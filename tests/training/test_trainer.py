@@ -174,7 +174,7 @@ def test_pose_losses_are_fp32_under_bf16():
     assert all(v.dtype == torch.float32 for v in terms.values())
     fp32 = trainer_mod.pose_losses(model, batch, "fp32")
     # bf16 keeps ~3 significant digits in the network; the losses agree to a few per cent.
-    assert float(terms["total"]) == pytest.approx(float(fp32["total"]), rel=0.05)
+    assert float(terms["total"].detach()) == pytest.approx(float(fp32["total"].detach()), rel=0.05)
 
 
 @pytest.mark.slow
