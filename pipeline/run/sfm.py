@@ -116,8 +116,8 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
 
     start = time.perf_counter()
     work = Path(work_dir)
-    if work.exists():
-        shutil.rmtree(work)
+    _remove_scratch(work)   # an earlier attempt's COLMAP inputs; anything else in the folder stays
+    (work / RESULT_NAME).unlink(missing_ok=True)
     image_dir = work / "images"
     image_dir.mkdir(parents=True)
     result = SfmResult(ok=False, key=key)
@@ -264,14 +264,22 @@ def _finish(result: SfmResult, repeats: dict[int, int], work: Path, start: float
     result.stats["seconds"] = round(time.perf_counter() - start, 2)
     result.stats["messages"] = list(result.messages)
     atomic_write_json(work / RESULT_NAME, result.to_json(), indent=1, sort_keys=True)
-    # The images and database are only inputs of COLMAP: keep OUT small.
-    for name in ("images", "sparse", "database.db"):
-        target = work / name
-        if target.is_dir():
-            shutil.rmtree(target)
-        elif target.exists():
-            target.unlink()
+    _remove_scratch(work)   # the images and database are only inputs of COLMAP: keep OUT small
     return result
+
+
+#: What the SfM itself writes into its work folder besides ``sfm.json`` (removed after each solve).
+SCRATCH_NAMES = ("images", "sparse", "database.db")
+
+
+def _remove_scratch(work: Path) -> None:
+    """Remove the SfM's own scratch entries from ``work`` — never the folder or other files in it."""
+    for name in SCRATCH_NAMES:
+        target = work / name
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        elif target.exists() or target.is_symlink():
+            target.unlink()
 
 
 def _frame_list(indices: list[int], limit: int = 12) -> str:

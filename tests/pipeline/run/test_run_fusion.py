@@ -197,3 +197,20 @@ def test_video_frames_are_decoded_for_the_sfm(tmp_path):
     assert result.frame_status[4] == "repeat of frame 3" and np.allclose(result.cameras[4], result.cameras[3])
     assert len(result.cameras) == len(refs)
     assert not (tmp_path / "sfm" / "images").exists()   # COLMAP's inputs are not kept
+
+
+def test_sfm_clears_only_its_own_scratch_files(tmp_path):
+    from pipeline.run.sfm import RESULT_NAME, SCRATCH_NAMES, solve_camera_path
+
+    work = tmp_path / "sfm"
+    work.mkdir()
+    (work / "notes.txt").write_text("a user's file")
+    (work / "images").mkdir()                      # an earlier attempt's scratch
+    (work / "images" / "old.png").write_bytes(b"x")
+    blank = np.full((48, 64, 3), 128, np.uint8)
+    K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+    result = solve_camera_path([(i, (lambda: blank.copy())) for i in range(3)], K, work)
+    assert not result.ok
+    assert (work / "notes.txt").read_text() == "a user's file"
+    assert (work / RESULT_NAME).is_file()
+    assert not any((work / name).exists() for name in SCRATCH_NAMES)
