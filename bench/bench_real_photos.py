@@ -24,10 +24,10 @@ sys.path.insert(0, str(REPO))
 
 
 def box_iou_xyxy(a, b) -> float:
-    """IoU of two (x1, y1, x2, y2) boxes, x2/y2 exclusive."""
-    inter = max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    area = lambda r: max(0.0, r[2] - r[0]) * max(0.0, r[3] - r[1])  # noqa: E731
-    return inter / (area(a) + area(b) - inter) if inter > 0 else 0.0
+    """IoU of two (x1, y1, x2, y2) boxes, x2/y2 exclusive (the pipeline's box IoU)."""
+    from pipeline.run.tracking import box_iou
+
+    return box_iou(np.asarray(a, float), np.asarray(b, float))
 
 
 def score_photo(photo, detections, min_score: float) -> list[dict]:

@@ -76,7 +76,7 @@ class _Track:
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two [y1, x1, y2, x2] boxes (exclusive ends)."""
+    """IoU of two [y1, x1, y2, x2] boxes (exclusive ends); the same formula serves [x1, y1, x2, y2]."""
     y1, x1 = max(a[0], b[0]), max(a[1], b[1])
     y2, x2 = min(a[2], b[2]), min(a[3], b[3])
     inter = max(0.0, float(y2 - y1)) * max(0.0, float(x2 - x1))

@@ -190,3 +190,17 @@ def test_persistent_workers_give_the_same_samples_as_fresh_workers(tmp_path):
         assert torch.equal(value, b[key]), key
     la, lb = read_log(tmp_path / "fresh" / "log.csv"), read_log(tmp_path / "kept" / "log.csv")
     assert [r["total"] for r in la] == [r["total"] for r in lb]
+
+
+@pytest.mark.parametrize("command", ["train", "train-scale", "eval"])
+def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, command):
+    out = tmp_path / "out"
+    argv = [command, "--data", str(FIXTURE), "--out", str(out), "--precision", "fp16"]
+    if command == "eval":
+        argv += ["--ckpt", str(tmp_path / "none.pt")]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "--precision" in err and "fp16" in err
+    assert not out.exists()
