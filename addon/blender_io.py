@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import bpy
@@ -664,8 +665,6 @@ def add_tracks(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX") 
 
     Returns the new track ids.  ``ValueError`` when the file's frames, size or K do not match the import.
     """
-    from dataclasses import replace
-
     filepath = os.path.abspath(bpy.path.abspath(filepath))
     root, cam_obj = find_root(scene), lapose_camera(scene)
     if root is None or cam_obj is None:

@@ -2,17 +2,19 @@
 from __future__ import annotations
 
 import os
+import pickle
 import tempfile
 from pathlib import Path
 
 import bpy
 import numpy as np
 
-from . import blender_io as bio
+from . import blender_io as bio, proxy_meshes
 from . import review
 from ._lapose.categories import category as category_info
-from ._lapose.formats import poses as poses_format
+from ._lapose.formats import nocs_dataset as layout, png, poses as poses_format
 from ._lapose.formats import world as world_format
+from ._lapose.formats.safe_pickle import load_pickle
 from ._lapose.geometry import Intrinsics, mask_to_bbox
 
 #: A keyed pose within these tolerances of the stored original counts as unchanged; F-curves hold
@@ -291,12 +293,6 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     surface points go to ``obj_models/synth_<split>.pkl`` (merged) and mugs get an identity
     ``mug_meta`` entry.  Returns the written prefixes (root-relative).
     """
-    import pickle
-
-    from . import proxy_meshes
-    from ._lapose.formats import nocs_dataset as layout
-    from ._lapose.formats import png
-
     root = Path(os.path.abspath(bpy.path.abspath(directory)))
     src = bio.source_path(scene)
     records = bio.frame_records(scene)
@@ -397,7 +393,6 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             models_path = root / "obj_models" / f"synth_{split}.pkl"
             merged = {}
             if models_path.exists():  # restricted unpickler: the dataset folder may come from anyone
-                from ._lapose.formats.safe_pickle import load_pickle
 
                 merged = load_pickle(models_path, "model points pickle")
             merged.update(models)

@@ -14,6 +14,7 @@ beside the imported poses file.
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 from pathlib import Path
@@ -29,8 +30,6 @@ BOX_ROLE = "box"
 
 
 def _intrinsics(cam_obj) -> tuple[np.ndarray, int, int]:
-    import json
-
     data = json.loads(cam_obj["lapose_K"])
     return np.asarray(data["K"], np.float64), int(data["width"]), int(data["height"])
 

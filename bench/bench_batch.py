@@ -29,7 +29,7 @@ SAMPLE = REPO / "examples" / "sample_sequence"
 def run_batch(out: Path, copies: int, engine: str, workers: int, overlays: bool) -> dict:
     """One ``lapose batch`` process; ``workers``: Ray workers, or the local engine's torch threads."""
     seqs = [f"s{k}={SAMPLE}" for k in range(1, copies + 1)]
-    cmd = [sys.executable, "-m", "lapose", "batch", *seqs, "--out", str(out), "--gt-masks", "--progress", "none",
+    cmd = [sys.executable, "-m", "pipeline", "batch", *seqs, "--out", str(out), "--gt-masks", "--progress", "none",
            "--engine", engine, "--fuse", "off"]  # SfM/fusion (driver-side, per sequence) measured in bench_fusion
     cmd += ["--workers", str(workers)] if engine == "ray" else ["--threads", str(workers)]
     if not overlays:

@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_memory.py [--megapixels 12 48] [--threads 1]
 
 For each size it writes one frame (the bundled sample's first frame, upscaled to 4:3 at that
-many megapixels, JPEG) into a temp folder and runs ``python -m lapose run FRAME_DIR --out TMP
+many megapixels, JPEG) into a temp folder and runs ``python -m pipeline run FRAME_DIR --out TMP
 --fov 60 --no-video --progress none`` in a child process with the bundled detector and pose
 model, then prints the child's peak resident set size from ``resource.getrusage(RUSAGE_CHILDREN)``
 (Linux: ``ru_maxrss`` in KiB; one child per size, so each figure is that run's own peak) and
@@ -42,7 +42,7 @@ def measure(megapixels: float, threads: int) -> tuple[tuple[int, int], float, fl
     """((w, h), peak RSS GB, seconds, exit code) of one ``lapose run`` child on one frame."""
     with tempfile.TemporaryDirectory(prefix="lapose-bench-mem-") as tmp:
         size = make_frame(Path(tmp) / "frames", megapixels)
-        cmd = [sys.executable, "-m", "lapose", "run", str(Path(tmp) / "frames"), "--out", str(Path(tmp) / "out"),
+        cmd = [sys.executable, "-m", "pipeline", "run", str(Path(tmp) / "frames"), "--out", str(Path(tmp) / "out"),
                "--fov", "60", "--no-video", "--progress", "none", "--threads", str(threads)]
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         t0 = time.perf_counter()

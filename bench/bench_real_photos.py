@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     from lapose.formats.check_set import read_check_set
     from pipeline.detector import Detector
     from pipeline.detector.evaluate import DEFAULT_MIN_SCORE
-    from pipeline.run.inputs import read_image
+    from lapose.formats.image import read_image
 
     torch.set_num_threads(args.threads)
     min_score = DEFAULT_MIN_SCORE if args.min_score is None else args.min_score

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from lapose.cli.train import parse_frame_size
+    from pipeline.cli.train import parse_frame_size
     from lapose.data.dataset import NocsInstanceDataset, SampleConfig, SourceSpec, collate
     from lapose.model.network import build_model
     from lapose.training.trainer import OptimConfig, build_optimizer, centralise_gradients, pose_losses

@@ -2,6 +2,7 @@
 
 Sub-packages: ``geometry`` and ``categories`` (conventions, numpy only), ``formats`` (file
 formats, numpy only), ``model`` and ``losses`` (torch), ``evaluation`` (metrics),
-``data`` and ``training`` (torch), ``cli`` (the ``lapose`` command).
+``data`` and ``training`` (torch).  The core imports nothing of ``pipeline`` (the application
+layer: runs, synthetic data, detector, the ``lapose`` command and the scripting API) nor of the add-on.
 """
 __version__ = "0.1.0"

@@ -1,4 +1,4 @@
-"""lapose.api: each facade call delegates to the module that owns the work."""
+"""pipeline.api: each facade call delegates to the module that owns the work."""
 import json
 import subprocess
 import sys
@@ -7,14 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapose import api
+from pipeline import api
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "examples" / "sample_sequence"
 
 
 def test_import_is_light():
-    code = ("import sys, lapose.api; heavy = [m for m in ('torch', 'bpy', 'cv2', 'timm', 'pipeline.synth.render') "
+    code = ("import sys, pipeline.api; heavy = [m for m in ('torch', 'bpy', 'cv2', 'timm', 'pipeline.synth.render') "
             "if m in sys.modules]; print(','.join(heavy))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
     assert proc.stdout.strip() == ""
@@ -170,7 +170,7 @@ def test_run_sequence_two_frames(tmp_path, tiny_ckpt):
 
 
 def _cli_config(monkeypatch, module, function, argv, result):
-    import lapose.cli.main
+    import pipeline.cli.main
 
     captured = {}
 
@@ -179,7 +179,7 @@ def _cli_config(monkeypatch, module, function, argv, result):
         return result
 
     monkeypatch.setattr(module, function, fake)
-    assert lapose.cli.main.main(argv) == 0
+    assert pipeline.cli.main.main(argv) == 0
     return captured["config"]
 
 

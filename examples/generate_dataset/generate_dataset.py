@@ -1,4 +1,4 @@
-"""Render a tiny synthetic NOCS dataset and a short camera-path sequence with Blender via ``lapose.api``.
+"""Render a tiny synthetic NOCS dataset and a short camera-path sequence with Blender via ``pipeline.api``.
 
 Usage (from the repository root):
     .venv/bin/python examples/generate_dataset/generate_dataset.py [--out out/examples/generate_dataset]
@@ -7,7 +7,7 @@ import argparse
 import time
 from pathlib import Path
 
-from lapose import api
+from pipeline import api
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""NOCS-format results -> metrics.json with ``lapose.api.evaluate_results``.
+"""NOCS-format results -> metrics.json with ``pipeline.api.evaluate_results``.
 
 Builds one results record per frame of the bundled sample sequence: the ground truth from
 poses_gt.jsonl, and "predictions" = the ground truth perturbed by a known error (6 cm along
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lapose import api
+from pipeline import api
 from lapose.categories import category
 from lapose.evaluation.metrics import format_table
 from lapose.formats.nocs_results import make_record, write_results

@@ -1,4 +1,4 @@
-"""Poses of the objects in one frame with ``lapose.api.estimate_poses`` (no tracking, no files written).
+"""Poses of the objects in one frame with ``pipeline.api.estimate_poses`` (no tracking, no files written).
 
 Usage (from the repository root):
     .venv/bin/python examples/run_pipeline/estimate_frame.py --ckpt MODEL.pt [--frame 0]
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lapose import api
+from pipeline import api
 from lapose.formats import nocs_dataset as nd
 from lapose.geometry.boxes import mask_to_bbox
 

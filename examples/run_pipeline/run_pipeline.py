@@ -1,4 +1,4 @@
-"""Run the pose pipeline on the bundled sample sequence through ``lapose.api`` and print the result.
+"""Run the pose pipeline on the bundled sample sequence through ``pipeline.api`` and print the result.
 
 Usage (from the repository root):
     .venv/bin/python examples/run_pipeline/run_pipeline.py [--ckpt MODEL.pt] [--out out/examples/run_pipeline]
@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from lapose import api
+from pipeline import api
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from PIL import Image, ImageEnhance
 
 
 @dataclass(frozen=True)
@@ -37,8 +38,6 @@ def color_augment(rgb: np.ndarray, rng: np.random.Generator, config: ColorAugCon
     With probability ``config.prob`` the four enhancers run in a random order; each of them is
     applied with its own probability and a factor drawn uniformly from its range (1 = identity).
     """
-    from PIL import Image, ImageEnhance
-
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"color_augment expects an HxWx3 uint8 RGB image, got {rgb.dtype} {rgb.shape}")

@@ -26,6 +26,9 @@ WINDOW_QUANTUM = 40
 PAD_SCALE = 1.5
 DZI_SCALE_RATIO = 0.25
 DZI_SHIFT_RATIO = 0.25
+#: ImageNet RGB statistics every stream's input is normalised with (values in [0, 1]).
+IMAGENET_MEAN = np.asarray((0.485, 0.456, 0.406), np.float32)
+IMAGENET_STD = np.asarray((0.229, 0.224, 0.225), np.float32)
 
 
 @dataclass(frozen=True)
@@ -167,10 +170,8 @@ def crop_coord_2d(width: int, height: int, center: tuple[float, float], size: fl
 
 def normalise_rgb(crop: np.ndarray) -> np.ndarray:
     """uint8 H×W×3 RGB → float32 3×H×W normalised with ImageNet statistics (as every stream expects)."""
-    from lapose.model.config import IMAGENET_MEAN, IMAGENET_STD  # plain dataclasses, no torch
-
     x = np.asarray(crop, dtype=np.float32) / 255.0
-    x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
+    x = (x - IMAGENET_MEAN) / IMAGENET_STD
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 

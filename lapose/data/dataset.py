@@ -36,12 +36,10 @@ from lapose.formats.safe_pickle import load_pickle
 from lapose.geometry.camera import CAMERA25, REAL275, Intrinsics
 
 from .augment import ColorAugConfig, color_augment, mask_boundary_noise
-from .crop import CropBox, crop_and_resize, crop_coord_2d, dzi_crop, inference_crop
+from .crop import IMAGENET_MEAN, IMAGENET_STD, CropBox, crop_and_resize, crop_coord_2d, dzi_crop, inference_crop
 
 logger = logging.getLogger("lapose.data")
 
-IMAGENET_MEAN = np.asarray((0.485, 0.456, 0.406), np.float32)
-IMAGENET_STD = np.asarray((0.229, 0.224, 0.225), np.float32)
 #: Instances with fewer visible pixels than this (in the stored frame) are not used for training.
 MIN_VISIBLE_PIXELS = 16
 

@@ -22,6 +22,8 @@ import numpy as np
 from lapose.categories import CATEGORIES
 from lapose.formats.atomic import atomic_write_bytes
 
+from .matching import ANY_ROTATION_DEG
+
 #: Dense thresholds of each pass (LaPose ``eval_precise=1``).  Translation in cm (abs) or d (norm).
 DENSE_IOU = [i / 100 for i in range(101)]
 DENSE_ROTATION_DEG = {"abs": [float(d) for d in range(71)], "norm": [float(d) for d in range(61)]}
@@ -35,8 +37,6 @@ _PASS_TITLES = {"abs": "metric", "norm": "scale-agnostic"}
 
 def dense_thresholds(pass_name: str, config) -> tuple[list[float], list[tuple[float, float]]]:
     """IoU thresholds and (degrees, shift) pairs of the dense curves of ``pass_name``."""
-    from lapose.evaluation.metrics import ANY_ROTATION_DEG
-
     pairs = [(deg, config.shift_sentinel) for deg in DENSE_ROTATION_DEG[pass_name]]
     pairs += [(ANY_ROTATION_DEG, _SHIFT_FACTOR[pass_name] * s) for s in DENSE_TRANSLATION[pass_name]]
     return list(DENSE_IOU), pairs

@@ -23,7 +23,20 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
+
+from lapose.categories import CATEGORIES
+from lapose.data.crop import IMAGENET_MEAN, IMAGENET_STD
+from lapose.data.dataset import (NocsSource, SampleConfig, SourceSpec, collate, detection_sample, iter_test_images,
+                                 make_sample)
+from lapose.evaluation.baseline_pnp import PnPConfig, solve_pnp_ransac
+from lapose.evaluation.curves import plot_ap_curves
+from lapose.evaluation.metrics import atomic_write_json, evaluate_results, write_metrics
+from lapose.formats.atomic import atomic_write_bytes, check_output_folder
+from lapose.formats.nocs_dataset import COLOR_SUFFIXES
+from lapose.formats.nocs_results import load_results_pickle, make_record, write_results
 
 logger = logging.getLogger("lapose.evaluation")
 
@@ -58,8 +71,6 @@ def read_detections(path: str | os.PathLike) -> list[dict]:
 
     Read with the restricted unpickler of :mod:`lapose.formats.nocs_results` (no code runs).
     """
-    from lapose.formats.nocs_results import load_results_pickle
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"detections not found: {path}")
@@ -84,8 +95,6 @@ def _match_key(text: str) -> str:
 
 def detections_by_image(records: list[dict], prefixes: list[str], root: str) -> dict[int, dict]:
     """Map test-image numbers to detection records by their ``image_path`` (matched on the path suffix)."""
-    from lapose.formats.nocs_dataset import COLOR_SUFFIXES
-
     keys = {}
     for i, prefix in enumerate(prefixes):
         rel = os.path.relpath(prefix, root)
@@ -134,8 +143,6 @@ def plot_uncertainty(path: str | os.PathLike, items: list[dict], dpi: int = 110)
     from matplotlib.figure import Figure
     from matplotlib.ticker import NullFormatter
 
-    from lapose.data.dataset import IMAGENET_MEAN, IMAGENET_STD
-    from lapose.formats.nocs_results import atomic_write_bytes
 
     streams = [s for s in ("conv", "dino") if f"mu_{s}" in items[0]]
     cols = 1 + 3 * len(streams)
@@ -191,17 +198,9 @@ def evaluate_model(config: EvalConfig) -> dict:
     """Run the model of ``config.ckpt`` on ``config.data`` and write everything into ``config.out``."""
     import torch
 
-    from lapose.categories import CATEGORIES
-    from lapose.data.dataset import (NocsSource, SampleConfig, SourceSpec, collate, detection_sample,
-                                     iter_test_images, make_sample)
-    from lapose.evaluation.baseline_pnp import PnPConfig, solve_pnp_ransac
-    from lapose.evaluation.metrics import evaluate_results, write_metrics
-    from lapose.evaluation.curves import plot_ap_curves
-    from lapose.formats.nocs_results import make_record, write_results
     from lapose.model.checkpoint import load_checkpoint, load_scale_checkpoint
     from lapose.device import resolve_device
 
-    from lapose.formats.atomic import check_output_folder
 
     check_output_folder(config.out, "--out")  # before the model loads: a bad --out is a user error, not a late crash
     if not Path(config.data).is_dir():
@@ -232,8 +231,6 @@ def evaluate_model(config: EvalConfig) -> dict:
     start = time.perf_counter()
     bar = None
     if config.progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=config.limit or len(source.prefixes), desc="eval", unit="img", dynamic_ncols=True)
     for test in iter_test_images(source, limit=config.limit):
         frame = test.frame
@@ -250,8 +247,6 @@ def evaluate_model(config: EvalConfig) -> dict:
             else:
                 rgb = frame.rgb
                 if frame.scale != 1.0:
-                    import cv2
-
                     rgb = cv2.resize(rgb, (frame.intrinsics.width, frame.intrinsics.height),
                                      interpolation=cv2.INTER_LINEAR)
                 masks = np.asarray(rec["pred_masks"]).astype(bool)
@@ -349,7 +344,6 @@ def evaluate_model(config: EvalConfig) -> dict:
     if config.baseline:
         summary["baseline_norm_mAP"] = bmetrics["norm"]["mAP"]
         summary["baseline_abs_mAP"] = bmetrics["abs"]["mAP"]
-    from lapose.evaluation.metrics import atomic_write_json
 
     atomic_write_json(out / "eval_summary.json", summary)
     return summary

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Rotation threshold meaning "any rotation" (the NOCS code appends 360 to the degree list).
+ANY_ROTATION_DEG = 360.0
+
 
 def _masks(shape: tuple[int, int, int], pred_valid, gt_valid) -> tuple[np.ndarray, np.ndarray]:
     G, M, N = shape

@@ -19,23 +19,23 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Iterable, Literal, Mapping
 
 import numpy as np
 
 from lapose.categories import CATEGORIES, NUM_CATEGORIES, Y_SYMMETRIC
+from lapose.evaluation import curves as curves_mod
 from lapose.evaluation.ap import descending_score_order, voc_ap
+from lapose.evaluation.curves import plot_ap_curves
 from lapose.evaluation.errors import normalise_rt, rotation_error_deg, translation_error
 from lapose.evaluation.iou import SYMMETRY_STEPS, IouMethod, pose_iou_3d
-from lapose.evaluation.matching import greedy_iou_match, greedy_pose_match
+from lapose.evaluation.matching import ANY_ROTATION_DEG, greedy_iou_match, greedy_pose_match
+from lapose.formats.atomic import atomic_write_bytes
+from lapose.formats.nocs_results import read_results, validate_record
 
 PassName = Literal["abs", "norm"]
-
-#: Rotation threshold meaning "any rotation" (the NOCS code appends 360 to the degree list).
-ANY_ROTATION_DEG = 360.0
-
 
 @dataclass(frozen=True)
 class MetricsConfig:
@@ -119,8 +119,6 @@ class FlatResults:
 
     @classmethod
     def from_records(cls, records: Iterable[Mapping], validate: bool = True) -> "FlatResults":
-        from lapose.formats.nocs_results import validate_record
-
         recs = [validate_record(r, "records", i) if validate else r for i, r in enumerate(records)]
 
         def cat(key: str, tail: tuple[int, ...], dtype) -> np.ndarray:
@@ -145,8 +143,6 @@ class FlatResults:
 
     def normalised(self) -> "FlatResults":
         """The scale-agnostic copy: every RT[:3, :] divided by its own cbrt(det RT[:3, :3])."""
-        from dataclasses import replace
-
         return replace(self, gt_RT=normalise_rt(self.gt_RT), pred_RT=normalise_rt(self.pred_RT))
 
 
@@ -326,11 +322,7 @@ def evaluate_results(records: Iterable[Mapping] | str | os.PathLike, *, config: 
     ``(metrics, curves)``, ``curves`` being the dense AP-vs-threshold data of
     :mod:`lapose.evaluation.curves` (for ``config``).
     """
-    from lapose.evaluation import curves as curves_mod
-
     if isinstance(records, (str, os.PathLike)):
-        from lapose.formats.nocs_results import read_results
-
         records, validate = read_results(records), False
     flat = FlatResults.from_records(records, validate=validate)
     passes = {"abs": flat, "norm": flat.normalised()}
@@ -375,8 +367,6 @@ def _json_safe(value: Any) -> Any:
 
 def atomic_write_json(path: str | os.PathLike, data: Any) -> Path:
     """Write ``data`` as indented JSON (NaN → null) atomically (temp file in the same folder, os.replace)."""
-    from lapose.formats.atomic import atomic_write_bytes
-
     text = json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n"
     return atomic_write_bytes(path, text.encode("utf-8"))
 
@@ -406,7 +396,6 @@ def write_metrics(out_dir: str | os.PathLike, metrics: Mapping, curves: Mapping 
     if plots:
         if curves is None:
             raise ValueError("write_metrics: plots=True needs the curves (evaluate_results(..., return_curves=True))")
-        from lapose.evaluation.curves import plot_ap_curves
 
         for i, path in enumerate(plot_ap_curves(curves, out_dir)):
             written[f"plot{i}"] = path

@@ -1,12 +1,10 @@
 """Synthetic NOCS-format results sets, for tests and for timing the evaluator.
 
-``python -m lapose.evaluation.synthetic --images 2750`` times :func:`evaluate_results` on a
-REAL275-sized noisy set (about 5 objects and 6 predictions per image) and prints the metrics.
+``bench/bench_metrics.py --images 2750`` times :func:`lapose.evaluation.metrics.evaluate_results`
+on a REAL275-sized noisy set made here (about 5 objects and 6 predictions per image).
 """
 from __future__ import annotations
 
-import argparse
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,31 +91,3 @@ def synthetic_results(n_images: int, seed: int = 0, config: SyntheticConfig = Sy
             "pred_scales": sizes_all / d_all[:, None],
         })
     return records
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="time the evaluator on a synthetic results set")
-    parser.add_argument("--images", type=int, default=2750)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--no-curves", action="store_true")
-    parser.add_argument("--no-legacy", action="store_true")
-    args = parser.parse_args(argv)
-    from lapose.evaluation.metrics import evaluate_results, format_table
-
-    start = time.perf_counter()
-    records = synthetic_results(args.images, args.seed)
-    made = time.perf_counter()
-    result = evaluate_results(records, legacy=not args.no_legacy, return_curves=not args.no_curves)
-    done = time.perf_counter()
-    metrics = result[0] if isinstance(result, tuple) else result
-    n_gt = sum(len(r["gt_class_ids"]) for r in records)
-    n_pred = sum(len(r["pred_class_ids"]) for r in records)
-    print(format_table(metrics, "norm"))
-    print(format_table(metrics, "abs"))
-    print(f"{args.images} images, {n_gt} GTs, {n_pred} predictions: generated in {made - start:.2f} s, "
-          f"evaluated in {done - made:.2f} s (curves: {not args.no_curves}, legacy: {not args.no_legacy})")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

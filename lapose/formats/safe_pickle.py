@@ -14,6 +14,8 @@ import os
 import pickle
 from typing import Any
 
+import numpy
+
 # (module, name) pairs the restricted unpickler may resolve: numpy arrays, dtypes and scalars
 # (numpy 1.x and 2.x module names, protocols 2-5) and a few harmless builtins.
 ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset({
@@ -41,8 +43,6 @@ class _RestrictedUnpickler(pickle.Unpickler):
         if (module, name) in ALLOWED_GLOBALS:
             return super().find_class(module, name)
         if (module, name) in NDARRAY_ALIASES:
-            import numpy  # noqa: PLC0415 - only files with arrays need it
-
             return numpy.ndarray
         raise pickle.UnpicklingError(
             f"refusing to load '{module}.{name}': only dicts, lists, strings, numbers and numpy arrays are "

@@ -11,6 +11,8 @@ import math
 
 import torch
 
+from lapose.categories import CATEGORIES, is_symmetric
+
 
 def y_rotations(steps: int = 360, dtype: torch.dtype = torch.float32,
                 device: torch.device | str = "cpu") -> torch.Tensor:
@@ -55,8 +57,6 @@ def symmetry_flags(cat_index: torch.Tensor, handle_visible: torch.Tensor | None 
 
     ``handle_visible`` (B,) bool defaults to all True (CAMERA mugs are always asymmetric).
     """
-    from lapose.categories import CATEGORIES, is_symmetric
-
     visible = handle_visible.tolist() if handle_visible is not None else [True] * len(cat_index)
     flags = [is_symmetric(CATEGORIES[int(c)], bool(v)) for c, v in zip(cat_index.tolist(), visible)]
     return torch.tensor(flags, dtype=torch.bool, device=cat_index.device)

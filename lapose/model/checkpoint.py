@@ -17,14 +17,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import torch
 
 from lapose import __version__
 from lapose.formats.atomic import atomic_write
 
-from .config import ModelConfig, ScaleNetConfig
+from .config import ModelConfig, ScaleNetConfig, preset
 from .network import LaPoseNet
 from .scale_net import ScaleNet
 
@@ -53,8 +53,6 @@ def _atomic_save(obj: dict, path: str | os.PathLike) -> None:
 
 
 def _scale_entry(scale_net: ScaleNet) -> dict:
-    from dataclasses import asdict
-
     return {"config_json": json.dumps(asdict(scale_net.cfg)),
             "state_dict": {k: v.detach().cpu() for k, v in scale_net.state_dict().items()}}
 
@@ -168,39 +166,17 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
                                                                                                    "{}")))
 
 
-def checkpoint_config(path: str | os.PathLike) -> ModelConfig:
-    """The :class:`ModelConfig` stored in pose checkpoint ``path`` (no model is built)."""
-    path = os.fspath(path)
-    obj = _read(path)
-    if obj["format"] != POSE_FORMAT:
-        raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
-    return ModelConfig.from_dict(json.loads(obj["config_json"]))
-
-
-def load_into(model: LaPoseNet, path: str | os.PathLike, partial: bool = False) -> list[str]:
+def load_into(model: LaPoseNet, path: str | os.PathLike) -> None:
     """Load the weights of checkpoint ``path`` into an existing ``model`` (e.g. to resume training).
 
     Raises ``ValueError`` when the checkpoint was saved for another architecture, naming both
-    presets and the differing keys.  With ``partial`` every tensor whose name and shape match is
-    loaded and the others keep the model's own values; returns the names of those (empty list
-    when everything was loaded).  A partial load that matches under half of the model's tensors
-    is refused: that is another model, not a changed head.
+    presets and the differing keys.
     """
     path = os.fspath(path)
     obj = _read(path)
     if obj["format"] != POSE_FORMAT:
         raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
     mine = architecture_id(model)
-    if partial and obj.get("architecture") != mine:
-        own = model.state_dict()
-        theirs = obj["state_dict"]
-        matching = {k: v for k, v in theirs.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
-        if len(matching) < len(own) / 2:
-            raise ValueError(f"checkpoint {path} (preset {obj.get('preset')!r}) shares only {len(matching)} of "
-                             f"{len(own)} tensors with this model (preset {model.config.preset!r}); a partial "
-                             "init needs the same backbone")
-        model.load_state_dict(matching, strict=False)
-        return sorted(set(own) - set(matching))
     if obj.get("architecture") != mine:
         theirs = _flatten(json.loads(obj["config_json"]))
         own = _flatten(model.config.to_dict())
@@ -211,7 +187,6 @@ def load_into(model: LaPoseNet, path: str | os.PathLike, partial: bool = False) 
                          f"id {obj.get('architecture')}) than this model (preset {model.config.preset!r}, id {mine}); "
                          f"config differs in {'; '.join(fields[:8]) or 'nothing'}; {detail}")
     model.load_state_dict(obj["state_dict"])
-    return []
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -243,8 +218,6 @@ def write_random_checkpoint(path: str | os.PathLike, preset_name: str = "tiny", 
 
     Returns ``path``.  The weights are not trained; poses it predicts are meaningless.
     """
-    from .config import preset
-
     torch.manual_seed(seed)
     config = preset(preset_name)
     model = LaPoseNet(config)

@@ -23,6 +23,7 @@ from lapose import __version__
 from lapose.categories import category, mean_diagonal
 from lapose.device import resolve_device
 from lapose.data.crop import inference_crop, instance_inputs, normalise_rgb
+from lapose.formats.detections import InstanceDetection
 from lapose.geometry import Intrinsics
 
 from .checkpoint import load_checkpoint, load_scale_checkpoint, save_checkpoint, write_random_checkpoint
@@ -41,15 +42,9 @@ CONFIDENCE_SIGMA = 0.05
 logger = logging.getLogger("lapose.model")
 
 
-@dataclass
-class Detection:
-    """One detected object: 1-based NOCS ``class_id`` (1..6), tight ``bbox`` [y1, x1, y2, x2]
-    int pixels (x2, y2 exclusive), instance ``mask`` (H, W) bool, detector ``score``."""
-
-    class_id: int
-    bbox: np.ndarray
-    mask: np.ndarray
-    score: float
+#: One detected object (1-based NOCS ``class_id``, ``bbox`` [y1, x1, y2, x2] int pixels with x2/y2
+#: exclusive, ``mask`` (H, W) bool, ``score``): the record every detections source yields.
+Detection = InstanceDetection
 
 
 @dataclass

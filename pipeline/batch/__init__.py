@@ -8,6 +8,8 @@ cluster with Ray Data.  Both run the same per-chunk inference and the same write
 from __future__ import annotations
 
 from .jobs import BatchConfig, BatchReport, SequenceJob, parse_sequence, plan_jobs, read_sequence_list, validate_jobs
+from .local import run_local
+from .ray_engine import check_address, run_ray
 
 
 def run_batch(cfg: BatchConfig, progress: str = "auto", **engine_options) -> BatchReport:
@@ -26,13 +28,11 @@ def run_batch(cfg: BatchConfig, progress: str = "auto", **engine_options) -> Bat
         except ImportError as exc:
             raise ValueError("--engine ray needs Ray Data: pip install -c constraints.txt 'ray[data]' "
                              "(or use --engine local)") from exc
-        from .ray_engine import check_address, run_ray
 
         if cfg.address:
             check_address(cfg.address)  # before OUT/batch.json is written
         report = BatchReport.start(cfg, jobs)
         return run_ray(cfg, jobs, preps, report, progress=progress, **engine_options)
-    from .local import run_local
 
     report = BatchReport.start(cfg, jobs)
     return run_local(jobs, preps, report, **engine_options)

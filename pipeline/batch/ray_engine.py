@@ -27,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 
+from pipeline.run.inputs import FrameReader
 from pipeline.run.runner import (OpenRun, PreparedRun, Progress, RunConfig, _process_chunk, finish_run,
                                  load_detector, load_estimator, open_run, prepare_run)
 from lapose.formats.poses import ModelInfo
@@ -97,8 +98,6 @@ class FramePoser:
         return self.preps[name]
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        from pipeline.run.inputs import FrameReader
-
         out: list[dict] = []
         keys = list(zip(batch["sequence"].tolist(), batch["chunk"].tolist(), batch["index"].tolist()))
         groups: dict[tuple[str, int], list[int]] = {}

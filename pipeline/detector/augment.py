@@ -23,7 +23,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
+
+from lapose.data.augment import ColorAugConfig, color_augment
+from lapose.formats.image import read_image
+from pipeline.synth.appearance import apply_camera_effects, sample_camera_effects
 
 
 @dataclass(frozen=True)
@@ -43,8 +48,6 @@ class DetectorAugConfig:
 def _zoom(rgb: np.ndarray, masks: np.ndarray, background: np.ndarray, scale: float,
           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Zoom by ``scale`` about a random point; the output keeps the input size."""
-    import cv2
-
     h, w = rgb.shape[:2]
     cx, cy = rng.uniform(0.25, 0.75) * w, rng.uniform(0.25, 0.75) * h
     # Affine map: output pixel p = scale * (input - c) + c', with c' chosen so the zoom centre stays in view.
@@ -60,12 +63,8 @@ def _zoom(rgb: np.ndarray, masks: np.ndarray, background: np.ndarray, scale: flo
 
 def _background_texture(shape: tuple[int, int], rng: np.random.Generator, photos: list[str]) -> np.ndarray:
     """An (H, W, 3) uint8 texture: a random crop of a photograph, or smooth coloured noise."""
-    import cv2
-
     h, w = shape
     if photos and rng.uniform() < 0.7:
-        from pipeline.run.inputs import read_image
-
         photo = read_image(photos[int(rng.integers(len(photos)))])
         ph, pw = photo.shape[:2]
         f = max(h / ph, w / pw) * rng.uniform(1.0, 2.0)
@@ -79,8 +78,6 @@ def _background_texture(shape: tuple[int, int], rng: np.random.Generator, photos
 
 
 def _hue_rotate(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    import cv2
-
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     hsv[..., 0] = ((hsv[..., 0].astype(np.int32) + int(rng.integers(0, 180))) % 180).astype(np.uint8)
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
@@ -91,11 +88,6 @@ def augment_sample(rgb: np.ndarray, masks: np.ndarray, labels: list[int], backgr
                    photos: list[str] | None = None) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Augmented ``(rgb (H, W, 3) uint8, masks (N, H, W) bool, labels)``; ``background`` (H, W) bool marks the
     pixels of no object at all (distractors included).  The inputs are not modified."""
-    import cv2
-
-    from lapose.data.augment import ColorAugConfig, color_augment
-    from pipeline.synth.appearance import apply_camera_effects, sample_camera_effects
-
     rgb, masks, background = np.ascontiguousarray(rgb), np.asarray(masks, bool), np.asarray(background, bool)
     if rng.uniform() < config.scale_prob:
         rgb, masks, background = _zoom(rgb, masks, background, float(rng.uniform(*config.scale_range)), rng)

@@ -12,6 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from lapose.formats import nocs_dataset as nd
+from pipeline.synth.appearance import photo_library
+
+from .augment import augment_sample
 
 
 def find_prefixes(root: str | os.PathLike) -> list[str]:
@@ -79,11 +82,7 @@ class DetectionDataset:
         masks = np.array([m for _, m in instances], dtype=bool).reshape(-1, *rgb.shape[:2])
         labels = [c for c, _ in instances]
         if self.augment is not None:
-            from .augment import augment_sample
-
             if self._photos is None:
-                from pipeline.synth.appearance import photo_library
-
                 self._photos = sorted(photo_library().values())
             background = nd.read_mask(prefix + "_mask.png") == nd.BACKGROUND_ID
             rgb, masks, labels = augment_sample(rgb, masks, labels, background, self.rng, self.augment, self._photos)

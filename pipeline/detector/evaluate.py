@@ -13,14 +13,22 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
+import os
+import time
 from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 import numpy as np
+from pycocotools import mask as mask_utils
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval
 
 from lapose.categories import CATEGORIES
+from lapose.formats.atomic import atomic_write_bytes
 
 from .data import find_prefixes, load_targets, split_prefixes
+from .inference import Detector
 
 #: Score below which ``lapose run`` drops the built-in detector's instances (its ``--min-score`` default).
 DEFAULT_MIN_SCORE = 0.3
@@ -53,8 +61,6 @@ def _bbox_xywh(mask: np.ndarray) -> list[float]:
 
 
 def _rle(mask: np.ndarray) -> dict:
-    from pycocotools import mask as mask_utils
-
     rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
     rle["counts"] = rle["counts"].decode("ascii")
     return rle
@@ -111,9 +117,6 @@ def _precision_recall_at(ev, min_score: float) -> dict:
 
 def coco_metrics(gt: dict, results: list[dict], min_score: float = DEFAULT_MIN_SCORE) -> dict:
     """``{"box": {...}, "mask": {...}}`` with AP, AP50, AP75, per_class and precision/recall at ``min_score``."""
-    from pycocotools.coco import COCO
-    from pycocotools.cocoeval import COCOeval
-
     with contextlib.redirect_stdout(io.StringIO()):  # pycocotools prints progress and tables
         coco_gt = COCO()
         coco_gt.dataset = gt
@@ -181,13 +184,6 @@ def run_detector_eval(cfg: DetectorEvalConfig) -> dict:
 
     Inputs are checked (checkpoint, data, options) before anything is written.
     """
-    import os
-    import time
-
-    from lapose.formats.atomic import atomic_write_bytes
-
-    from .inference import Detector
-
     if not 0.0 <= cfg.min_score <= 1.0:
         raise ValueError(f"--min-score must be in [0, 1], got {cfg.min_score}")
     prefixes = select_prefixes(cfg.data, cfg.val_fraction, cfg.seed, cfg.limit)
@@ -204,7 +200,6 @@ def run_detector_eval(cfg: DetectorEvalConfig) -> dict:
               "split": {"val_fraction": cfg.val_fraction, "seed": cfg.seed} if cfg.val_fraction else "all",
               "limit": cfg.limit, "seconds": round(seconds, 2),
               "evaluator": "pycocotools COCOeval (AP = mean over IoU 0.50:0.95, area all, 100 detections)"}
-    import json
 
     os.makedirs(cfg.out, exist_ok=True)
     atomic_write_bytes(os.path.join(cfg.out, METRICS_FILE), (json.dumps(report, indent=1) + "\n").encode())

@@ -6,9 +6,12 @@ import os
 from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 from lapose import __version__
+from lapose.formats.atomic import atomic_write_bytes
+from lapose.formats.detections import InstanceDetection
 from lapose.geometry import mask_to_bbox
 
 from .model import DetectorConfig, build_maskrcnn
@@ -22,7 +25,6 @@ def save_detector_checkpoint(path: str | os.PathLike, model, config: DetectorCon
     """Save weights (float16 by default, halving the file) + config atomically."""
     import torch
 
-    from lapose.formats.atomic import atomic_write_bytes
 
     state = {k: (v.half() if half and v.is_floating_point() else v).cpu() for k, v in model.state_dict().items()}
     obj = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "lapose_version": __version__,
@@ -86,8 +88,6 @@ class Detector:
         before); larger ones are area-averaged to twice that size and only the kept masks
         are scaled back up (:meth:`_full_size_mask`).
         """
-        import cv2
-
         h, w = image.shape[:2]
         scale = min(self.config.min_size / min(h, w), self.config.max_size / max(h, w))
         if scale >= 0.5:
@@ -97,16 +97,12 @@ class Detector:
 
     def _full_size_mask(self, soft: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """A soft mask of the working image, bilinearly scaled to the frame's (H, W) and thresholded."""
-        import cv2
-
         return cv2.resize(soft.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR) \
             >= self.mask_threshold
 
     def detect(self, images: Sequence[np.ndarray]):
         """Instances of each (H, W, 3) uint8 RGB image: list (per image) of ``InstanceDetection``."""
         import torch
-
-        from pipeline.run.detections import InstanceDetection
 
         out = []
         with torch.no_grad():

@@ -15,9 +15,14 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+from lapose.formats.atomic import atomic_write_bytes, atomic_write_json
+
+from .augment import DetectorAugConfig
 from .data import DetectionDataset, collate, find_prefixes, split_prefixes
 from .evaluate import evaluate_detector, format_report
-from .inference import Detector, save_detector_checkpoint
+from .inference import Detector, load_detector_checkpoint, save_detector_checkpoint
 from .model import DetectorConfig, build_maskrcnn
 
 LOG = logging.getLogger("lapose.detector")
@@ -61,7 +66,6 @@ class TrainReport:
 
 def _seed_worker(_worker_id: int) -> None:
     """Each DataLoader worker (and epoch) draws its own flips and augmentations (torch seeds it afresh)."""
-    import numpy as np
     import torch
 
     info = torch.utils.data.get_worker_info()
@@ -72,8 +76,6 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     """Train, evaluate on the held-out images, write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``."""
     import torch
     from torch.utils.data import DataLoader
-
-    from pipeline.run.manifest import atomic_write_json
 
     if cfg.epochs < 1 or cfg.batch_size < 1 or not 0.0 <= cfg.val_fraction < 1.0:
         raise ValueError("--epochs and --batch-size must be >= 1 and --val-fraction in [0, 1)")
@@ -87,14 +89,11 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size,
                                   "max_size": max(cfg.model.max_size, 2 * cfg.image_size)})
     if cfg.init is not None:
-        from .inference import load_detector_checkpoint
-
         model, init_cfg, _ = load_detector_checkpoint(cfg.init, cfg.device)
         model_cfg = DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size})
         model.transform.min_size = (cfg.image_size,)
     else:
         model = build_maskrcnn(model_cfg).to(cfg.device)
-    from .augment import DetectorAugConfig
 
     augment = DetectorAugConfig() if cfg.augment == "domain" else None
     loader = DataLoader(DetectionDataset(train, train=True, seed=cfg.seed, augment=augment),
@@ -155,8 +154,7 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
              "data": str(Path(cfg.data).resolve()), "seed": cfg.seed, "init": cfg.init, "lr": cfg.lr,
              "epochs": cfg.epochs, "batch_size": cfg.batch_size, "image_size": cfg.image_size, "augment": cfg.augment}
     save_detector_checkpoint(ckpt, model, model_cfg, metrics, extra)
-    atomic_write_json(out / "eval.json", {"metrics": metrics, **extra})
-    from lapose.formats.atomic import atomic_write_bytes
+    atomic_write_json(out / "eval.json", {"metrics": metrics, **extra}, indent=1, sort_keys=True)
 
     atomic_write_bytes(out / "train_log.jsonl", ("\n".join(log_lines) + "\n").encode())
     return TrainReport(str(ckpt), len(train), len(val), step, seconds, metrics)

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from lapose.categories import CATEGORIES
+from lapose.formats.atomic import atomic_write_bytes
+from lapose.formats.poses import read_poses
 
 from .box_track import BoxTrackConfig, box_mask, check_box, follow_box
 from .detections import rle_encode
@@ -77,9 +79,6 @@ def add_object(cfg: AddObjectConfig) -> tuple[RunSummary, dict]:
 
     Everything is checked (poses file, frame, box, category, input frames) before anything is written.
     """
-    from lapose.formats.atomic import atomic_write_bytes
-    from lapose.formats.poses import read_poses
-
     if cfg.category not in CATEGORIES:
         raise ValueError(f"--category {cfg.category!r} is not one of {', '.join(CATEGORIES)}")
     if not os.path.isfile(cfg.poses):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -45,15 +46,11 @@ def check_box(box, width: int, height: int) -> tuple[float, float, float, float]
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
-    import cv2
-
     return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
 
 
 def _step(prev_grey: np.ndarray, next_grey: np.ndarray, box: np.ndarray, cfg: BoxTrackConfig) -> np.ndarray | None:
     """The box in the next frame, or None when the object is lost."""
-    import cv2
-
     h, w = prev_grey.shape
     x1, y1, x2, y2 = np.clip(np.round(box).astype(int), [0, 0, 0, 0], [w, h, w, h])
     if x2 - x1 < 4 or y2 - y1 < 4:
@@ -85,8 +82,6 @@ def _step(prev_grey: np.ndarray, next_grey: np.ndarray, box: np.ndarray, cfg: Bo
 def box_mask(rgb: np.ndarray, box, iterations: int = 3, work_px: int = 160) -> np.ndarray:
     """(H, W) bool mask of the object in ``box`` (x1, y1, x2, y2): GrabCut on a crop around the box
     (margin of a quarter of the box, longer side resampled to ``work_px``), or the box where GrabCut fails."""
-    import cv2
-
     h, w = rgb.shape[:2]
     x1, y1, x2, y2 = np.clip(np.round(np.asarray(box, float)).astype(int), [0, 0, 0, 0], [w, h, w, h])
     rect_mask = np.zeros((h, w), bool)

@@ -26,28 +26,19 @@ import json
 import os
 import re
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from lapose.categories import CATEGORIES
+from lapose.formats import nocs_dataset as nd
+from lapose.formats.detections import InstanceDetection
+from lapose.formats.nocs_results import load_results_pickle
 from lapose.geometry import mask_to_bbox
 
 from .inputs import FrameRef, natural_key
-
-
-@dataclass
-class InstanceDetection:
-    """One detected instance in one frame.
-
-    ``class_id`` is the 1-based NOCS class id, ``bbox`` = [y1, x1, y2, x2] int pixels with
-    x2/y2 exclusive, ``mask`` an (H, W) bool array of the frame's size, ``score`` in [0, 1].
-    """
-
-    class_id: int
-    bbox: np.ndarray
-    mask: np.ndarray
-    score: float
 
 
 class DetectionsFormatError(ValueError):
@@ -121,8 +112,6 @@ def _rle_counts_to_string(counts: list[int]) -> str:
 
 def polygons_to_mask(polygons: list, height: int, width: int) -> np.ndarray:
     """Rasterise COCO polygons ``[[x1, y1, x2, y2, ...], ...]`` (pixel coordinates) to a bool mask."""
-    import cv2
-
     canvas = np.zeros((height, width), dtype=np.uint8)
     for poly in polygons:
         if not isinstance(poly, (list, tuple)) or any(isinstance(v, (bool, str)) or v is None for v in poly):
@@ -383,10 +372,6 @@ def _nocs_instances(result: dict) -> list[InstanceDetection]:
 
 def _read_pkl(path: str):
     """Unpickle with the NOCS results module's restricted unpickler (plain containers + numpy only)."""
-    from pathlib import Path
-
-    from lapose.formats.nocs_results import load_results_pickle
-
     try:
         return load_results_pickle(Path(path))
     except ValueError as exc:
@@ -501,8 +486,6 @@ def load_gt_detections(frames: list[FrameRef]) -> DetectionSet:
     The ``_label.pkl`` poses, when present, become the NOCS export's ``gt_*`` fields, so the
     run can be scored with ``lapose metrics``.  Raises ``ValueError`` when no frame has GT.
     """
-    from lapose.formats import nocs_dataset as nd
-
     loaders, extras = {}, {}
     for ref in frames:
         prefix = gt_prefix(ref)

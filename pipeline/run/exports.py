@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from lapose.categories import category
+from lapose.formats.nocs_results import make_record, write_results_folder
 from lapose.formats.poses import FramePoses
 
 from lapose.formats.atomic import atomic_write_bytes
@@ -76,8 +77,6 @@ def read_bop_csv(path: str | os.PathLike) -> list[dict]:
 
 def nocs_record(fp: FramePoses, extras: dict | None = None) -> dict:
     """NOCS results record of one frame (checked by ``lapose.formats.nocs_results.make_record``)."""
-    from lapose.formats.nocs_results import make_record
-
     extras = dict(extras or {})
     n = len(fp.instances)
     rts = np.tile(np.eye(4), (n, 1, 1))
@@ -107,7 +106,5 @@ def nocs_record(fp: FramePoses, extras: dict | None = None) -> dict:
 def write_nocs_results(out_dir: str | os.PathLike, frames: list[FramePoses], names: dict[int, str],
                        extras: dict[int, dict] | None = None) -> list[Path]:
     """One ``results_<name>.pkl`` per frame under ``out_dir`` (atomic writes)."""
-    from lapose.formats.nocs_results import write_results_folder
-
     records = [nocs_record(fp, (extras or {}).get(fp.frame)) for fp in frames]
     return write_results_folder(out_dir, records, [names[fp.frame] for fp in frames])

@@ -7,7 +7,7 @@ before ``frame10``).
 
 Pixel formats: grey is repeated to RGB; 16-bit integer images are scaled to 8 bit (÷257);
 float images (EXR) are taken as linear and sRGB-encoded; an alpha channel is *composited over
-mid-grey* (:data:`ALPHA_BACKGROUND`) — a cut-out keeps its colours, transparent areas become
+mid-grey* (:data:`lapose.formats.image.ALPHA_BACKGROUND`) — a cut-out keeps its colours, transparent areas become
 neutral grey — and never multiplied into the colours.
 """
 from __future__ import annotations
@@ -18,7 +18,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from lapose.formats.image import FrameReadError, image_size, read_image
 
 #: Still-image extensions read through OpenImageIO (lower case, with the dot).
 IMAGE_EXTENSIONS: frozenset[str] = frozenset({".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff", ".bmp"})
@@ -27,15 +30,9 @@ VIDEO_EXTENSIONS: frozenset[str] = frozenset({".mp4", ".avi", ".mov", ".mkv", ".
 
 #: Largest frame processed (width x height); larger ones are refused before any work (memory).
 MAX_FRAME_PIXELS = 64_000_000
-#: sRGB value (0..1) that transparent pixels of an RGBA frame are composited over.
-ALPHA_BACKGROUND = 0.5
 
 #: File-name suffixes of NOCS auxiliary images that must not be taken as frames.
 _NOCS_AUX = re.compile(r"_(coord|depth|mask|nocs|label)\.[^.]+$", re.IGNORECASE)
-
-
-class FrameReadError(RuntimeError):
-    """A single frame could not be decoded (the run records it as failed and goes on)."""
 
 
 def natural_key(text: str) -> list:
@@ -137,7 +134,6 @@ def video_truncation_warning(frames: list[FrameRef]) -> str | None:
     """A warning when a video decodes to fewer frames than its container declares (a truncated file)."""
     if not frames or frames[0].video_frame is None:
         return None
-    import cv2
 
     cap = cv2.VideoCapture(frames[0].path)
     try:
@@ -152,8 +148,6 @@ def video_truncation_warning(frames: list[FrameRef]) -> str | None:
 
 def count_video_frames(path: str) -> int:
     """Number of decodable frames, counted by grabbing them (container counts can be wrong)."""
-    import cv2
-
     cap = cv2.VideoCapture(path)
     if not cap.isOpened():
         raise ValueError(f"OpenCV cannot open video {path!r}")
@@ -164,86 +158,6 @@ def count_video_frames(path: str) -> int:
     finally:
         cap.release()
     return count
-
-
-def _srgb_encode(linear: np.ndarray) -> np.ndarray:
-    return np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * np.power(linear, 1 / 2.4) - 0.055)
-
-
-def _to_uint8_rgb(pixels: np.ndarray, fmt: str, alpha_channel: int = -1, associated: bool = False) -> np.ndarray:
-    """Convert OIIO pixels (H, W, C) to uint8 RGB; float data (EXR) is taken as linear and sRGB-encoded.
-
-    ``alpha_channel``: index of the alpha channel (-1: none); ``associated``: the colours are
-    premultiplied by alpha (EXR) rather than straight (PNG).  Alpha is composited over
-    :data:`ALPHA_BACKGROUND` grey.
-    """
-    if pixels.ndim == 2:
-        pixels = pixels[..., None]
-    channels = pixels.shape[2]
-    if alpha_channel < 0 and channels in (2, 4):
-        alpha_channel = channels - 1
-    colour = [c for c in range(channels) if c != alpha_channel][:3]
-    rgb = pixels[..., colour]
-    if rgb.shape[2] < 3:
-        rgb = np.repeat(rgb[..., :1], 3, axis=2)
-    is_float = fmt in ("half", "float", "double")
-    if alpha_channel < 0 or alpha_channel >= channels:
-        if pixels.dtype == np.uint8:
-            return np.ascontiguousarray(rgb)
-        if pixels.dtype == np.uint16:
-            return np.ascontiguousarray((rgb.astype(np.float32) / 257.0 + 0.5).astype(np.uint8))
-        linear = np.clip(np.nan_to_num(rgb.astype(np.float32)), 0.0, 1.0)
-        return np.ascontiguousarray(((_srgb_encode(linear) if is_float else linear) * 255.0 + 0.5).astype(np.uint8))
-    scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(pixels.dtype, 1.0)
-    colour_f = np.nan_to_num(rgb.astype(np.float32) / scale)
-    alpha = np.clip(np.nan_to_num(pixels[..., alpha_channel:alpha_channel + 1].astype(np.float32) / scale), 0.0, 1.0)
-    if is_float:  # linear light: composite in linear, then encode
-        background = ((ALPHA_BACKGROUND + 0.055) / 1.055) ** 2.4
-        straight = colour_f if associated else colour_f * alpha
-        srgb = _srgb_encode(np.clip(straight + background * (1.0 - alpha), 0.0, 1.0))
-    else:
-        straight = colour_f if associated else colour_f * alpha
-        srgb = np.clip(straight + ALPHA_BACKGROUND * (1.0 - alpha), 0.0, 1.0)
-    return np.ascontiguousarray((srgb * 255.0 + 0.5).astype(np.uint8))
-
-
-def read_image(path: str) -> np.ndarray:
-    """Read a still image as (H, W, 3) uint8 RGB with OpenImageIO; ``FrameReadError`` if it fails."""
-    import OpenImageIO as oiio
-
-    config = oiio.ImageSpec()
-    config.attribute("oiio:UnassociatedAlpha", 1)  # PNG & co: straight colours, we composite ourselves
-    inp = oiio.ImageInput.open(path, config)
-    if inp is None:
-        raise FrameReadError(f"cannot open image {path!r}: {oiio.geterror()}")
-    try:
-        spec = inp.spec()
-        fmt = str(spec.format)
-        native = fmt in ("uint8", "uint16")
-        associated = spec.alpha_channel >= 0 and not spec.get_int_attribute("oiio:UnassociatedAlpha", 0)
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, fmt if native else "float")
-        if pixels is None or inp.has_error:
-            raise FrameReadError(f"cannot decode image {path!r}: {inp.geterror() or 'truncated or corrupt data'}")
-    finally:
-        inp.close()
-    pixels = np.asarray(pixels)
-    if pixels.size == 0:
-        raise FrameReadError(f"image {path!r} has no pixels")
-    return _to_uint8_rgb(pixels, fmt, spec.alpha_channel, associated)
-
-
-def image_size(path: str) -> tuple[int, int]:
-    """(width, height) of a still image from its header, without decoding pixels."""
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise FrameReadError(f"cannot open image {path!r}: {oiio.geterror()}")
-    try:
-        spec = inp.spec()
-        return int(spec.width), int(spec.height)
-    finally:
-        inp.close()
 
 
 class FrameReader:
@@ -261,8 +175,6 @@ class FrameReader:
         return self._read_video(ref.path, ref.video_frame)
 
     def _read_video(self, path: str, frame: int) -> np.ndarray:
-        import cv2
-
         if self._cap is None or self._cap_path != path or frame < self._next_frame:
             self.close()
             self._cap = cv2.VideoCapture(path)

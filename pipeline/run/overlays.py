@@ -11,10 +11,11 @@ import os
 import tempfile
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from lapose.formats.poses import FramePoses, PoseInstance
-from lapose.geometry import BOX_EDGES, project, project_box
+from lapose.geometry import BOX_EDGES, posed_box_corners, project, project_box
 
 from lapose.formats.atomic import atomic_write_bytes, default_file_mode
 
@@ -23,24 +24,18 @@ _AXIS_COLOURS_RGB = ((230, 40, 40), (40, 200, 40), (40, 90, 240))
 
 def track_colour(track_id: int) -> tuple[int, int, int]:
     """A stable, saturated RGB colour for a track id (golden-ratio hue steps)."""
-    import cv2
-
     hue = int((track_id * 0.6180339887 % 1.0) * 179)
     hsv = np.uint8([[[hue, 220, 255]]])
     return tuple(int(c) for c in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
 
 
 def _in_front(R, t, size) -> bool:
-    from lapose.geometry import posed_box_corners
-
     return bool((posed_box_corners(R, t, size)[:, 2] > 1e-3).all())
 
 
 def draw_instance(image: np.ndarray, inst: PoseInstance, K: np.ndarray, thickness: int = 2,
                   label: bool = True) -> None:
     """Draw one instance's projected box, axes and label onto an RGB uint8 ``image`` in place."""
-    import cv2
-
     if not _in_front(inst.R, inst.t, inst.size):
         return
     colour = track_colour(inst.track_id)
@@ -76,8 +71,6 @@ def draw_heatmap(rgb: np.ndarray, poses: FramePoses, masks: list[np.ndarray | No
 
     ``value_range`` = (low, high) σ² of the whole run, so colours compare across frames.
     """
-    import cv2
-
     canvas = rgb.astype(np.float32).copy()
     low, high = np.log(max(value_range[0], 1e-12)), np.log(max(value_range[1], 1e-12))
     for inst, mask in zip(poses.instances, masks):
@@ -95,8 +88,6 @@ def draw_heatmap(rgb: np.ndarray, poses: FramePoses, masks: list[np.ndarray | No
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Encode RGB uint8 as PNG and write it atomically."""
-    import cv2
-
     ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError(f"PNG encoding failed for {path}")
@@ -109,8 +100,6 @@ def write_video(path: str | os.PathLike, image_paths: list[str | os.PathLike], f
     Frames of another size than the first are letter-boxed to it.  Returns None when
     there are no frames or OpenCV has no MP4 encoder.
     """
-    import cv2
-
     path = Path(path)
     images = [p for p in image_paths if os.path.isfile(p)]
     if not images:

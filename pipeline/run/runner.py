@@ -26,7 +26,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
 
+import cv2
 import numpy as np
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from lapose import __version__
 from lapose.categories import CATEGORIES, category, is_symmetric
@@ -37,6 +40,7 @@ from . import exports, fusion, overlays
 from .camera import CameraModel, check_size, resolve_camera
 from lapose.formats.world import WORLD_FILE, write_world
 from lapose.fusion import FusionConfig
+from pipeline.detector import Detector
 
 from .detections import DetectionSet, InstanceDetection, load_detections, load_gt_detections
 from .inputs import (MAX_FRAME_PIXELS, FrameReader, FrameReadError, FrameRef, frame_key, frame_size, list_frames,
@@ -184,8 +188,6 @@ class Progress:
         self.mode = "none" if mode == "none" else ("bar" if use_bar else "log")
         self._bar = None
         if self.mode == "bar":
-            from tqdm import tqdm
-
             self._bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr)
 
     def update(self, frames: int, objects: int) -> None:
@@ -388,8 +390,6 @@ def load_detector(checkpoint: str, device: str, min_score: float = 0.0) -> Insta
     Pass the least score the run uses (:func:`candidate_floor`).  Greedy NMS decides a box
     only from higher-scored ones, so dropping low scores early changes nothing above it.
     """
-    from pipeline.detector import Detector
-
     try:
         return Detector.from_checkpoint(checkpoint, device=device,
                                         score_threshold=max(Detector.score_threshold, float(min_score)))
@@ -551,7 +551,6 @@ def run_pipeline(cfg: RunConfig, estimator: Estimator | None = None,
     progress = Progress(run.remaining, cfg.progress)
     reader = FrameReader()
     t_infer = time.perf_counter()
-    from tqdm.contrib.logging import logging_redirect_tqdm
 
     try:
         with logging_redirect_tqdm(loggers=[logging.getLogger("lapose")]):  # warnings do not break the bar
@@ -1030,8 +1029,6 @@ def write_overlays(prep: PreparedRun, manifest: RunManifest, out: Path, frames_p
 
 def _source_fps(frames: list[FrameRef]) -> float | None:
     if frames and frames[0].video_frame is not None:
-        import cv2
-
         cap = cv2.VideoCapture(frames[0].path)
         fps = cap.get(cv2.CAP_PROP_FPS)
         cap.release()

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from lapose.formats.atomic import atomic_write_json
@@ -111,7 +112,6 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
     attempt; the result is saved with ``key`` so :func:`load_cached` can reuse it.  Never
     raises for bad footage: failures come back as ``ok=False`` with messages.
     """
-    import cv2
     import pycolmap
 
     start = time.perf_counter()

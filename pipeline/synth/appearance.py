@@ -38,6 +38,7 @@ import importlib.util
 import os
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 #: Appearance presets (``--appearance``).
@@ -361,8 +362,6 @@ def apply_camera_effects(bgr: np.ndarray, effects: dict, seed_offset: int = 0) -
     ``effects["seed"] + seed_offset`` (a sequence passes the frame index).  Geometry is
     unchanged: pixel (u, v) still shows the same surface point, so labels stay exact.
     """
-    import cv2  # noqa: PLC0415
-
     if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise ValueError(f"expected an (H, W, 3) uint8 image, got {bgr.dtype} {bgr.shape}")
     rng = np.random.default_rng([int(effects.get("seed", 0)), int(seed_offset)])

@@ -20,6 +20,7 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import pickle
 import re
 import sys
 import tempfile
@@ -28,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
 import numpy as np
+from tqdm import tqdm
 
 from lapose import __version__
 from lapose.categories import CATEGORIES, category
@@ -476,8 +478,6 @@ def _progress(total: int, enabled: bool, label: str) -> Callable[[dict | None], 
     if not enabled or total == 0:
         return lambda record: None
     if sys.stderr.isatty():
-        from tqdm import tqdm  # noqa: PLC0415
-
         bar = tqdm(total=total, desc=label, unit="img")
 
         def update(record):
@@ -541,8 +541,6 @@ def write_object_models(out: str, split: str, shape_ids: list[str], config: Gene
     Our mugs are modelled in the body-centred frame already, so their ``mug_meta`` entries are
     the identity ``[0, 0, 0], 1``: a loader applying the SPD re-centring changes nothing.
     """
-    import pickle  # noqa: PLC0415
-
     import trimesh  # noqa: PLC0415
 
     models = {}

@@ -22,6 +22,7 @@ import os
 import sys
 
 import numpy as np
+from tqdm import tqdm
 
 from lapose.formats import nocs_dataset as nd
 from lapose.formats.safe_pickle import UnsafePickleError, load_pickle
@@ -169,8 +170,6 @@ def prepare_dataset(data: str, split: str | None = None, overwrite: bool = False
     errors = []
     iterator = prefixes
     if progress and sys.stderr.isatty():
-        from tqdm import tqdm  # noqa: PLC0415
-
         iterator = tqdm(prefixes, desc="labels", unit="img")
     for prefix in iterator:
         path = nd.image_files(prefix)["label"]

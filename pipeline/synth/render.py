@@ -17,10 +17,13 @@ Two renders per image, on the same Blender scene:
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import time
 from dataclasses import dataclass
 
+import OpenImageIO as oiio
+import cv2
 import numpy as np
 
 from lapose.blender.camera import apply_intrinsics
@@ -626,8 +629,6 @@ class Renderer:
         The scene's ``camera_effects`` (varied preset) are applied to this image only, with noise
         drawn from ``effects_seed`` (the image or frame index).
         """
-        import cv2  # noqa: PLC0415
-
         start = time.perf_counter()
         self._set_rgb_mode()
         bmp = os.path.join(self.staging_dir, f"color_{os.getpid()}.bmp")
@@ -647,8 +648,6 @@ class Renderer:
 
     def _render_exr(self, material, name: str) -> np.ndarray:
         """Render with ``material`` on every object to a single-part RGBA float EXR; returns (H, W, 4)."""
-        import OpenImageIO as oiio  # noqa: PLC0415
-
         self.scene.view_layers[0].material_override = material
         path = os.path.join(self.staging_dir, f"{name}_{os.getpid()}.exr")
         self.scene.render.filepath = path
@@ -750,7 +749,6 @@ class Renderer:
         os.replace(color_tmp, files["color"])
         label_blob = nd.label_bytes(label)
         nd.atomic_write_bytes(files["label"], label_blob)
-        import hashlib  # noqa: PLC0415
 
         return {"prefix": prefix,
                 "instances": [[int(c), int(i), m] for c, i, m in zip(label["class_ids"], label["instance_ids"],

@@ -19,10 +19,12 @@ import os
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from lapose.categories import category
 from lapose.formats import nocs_dataset as nd
+from lapose.formats.poses import FramePoses, PoseInstance, write_poses
 
 from .appearance import check_appearance
 from .generate import (PROGRESS_DIR, STAGING_DIR, GeneratorError, RunLock, ShapeLibrary, _append_record, _progress,
@@ -191,8 +193,6 @@ def _link_colour(frame_path: str, colour_path: str, symlink: bool) -> None:
 
 def _write_jpeg_frame(png_path: str, jpeg_path: str, quality: int) -> None:
     """Re-encode the rendered colour PNG as a JPEG frame (atomically)."""
-    import cv2  # noqa: PLC0415
-
     bgr = cv2.imread(png_path, cv2.IMREAD_COLOR)
     if bgr is None:
         raise RuntimeError(f"the renderer wrote no readable colour image to {png_path}")
@@ -263,8 +263,6 @@ def _render_locked(config: SequenceConfig, spec: SceneSpec, path: list[np.ndarra
 
 def finalise_sequence(config: SequenceConfig, spec: SceneSpec, path: list[np.ndarray], seconds: float,
                       rendered: int) -> dict:
-    from lapose.formats.poses import FramePoses, PoseInstance, write_poses  # noqa: PLC0415
-
     done = read_records(config.out, RECORD_NAME)
     frames = sorted(f for f in done if f < config.frames)
     nd.write_list(nd.list_file(config.out, "test"), [f"nocs/{frame_name(f)}" for f in frames])

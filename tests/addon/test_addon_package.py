@@ -11,9 +11,9 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 import lapose  # noqa: E402
-from lapose.cli.addon import VENDOR_DIR, check_imports, repo_root  # noqa: E402
-from lapose.cli import addon as addon_cli  # noqa: E402
-from lapose.cli.main import CommandError  # noqa: E402
+from pipeline.cli.addon import VENDOR_DIR, check_imports, repo_root  # noqa: E402
+from pipeline.cli import addon as addon_cli  # noqa: E402
+from pipeline.cli.main import CommandError  # noqa: E402
 
 pytestmark = pytest.mark.blender
 
@@ -23,9 +23,9 @@ OPERATORS = ["import_scene.lapose_poses", "lapose.export_poses", "lapose.export_
 
 
 #: ``lapose addon ...`` through this module's own parser only, so these tests do not depend on the
-#: other sub-commands registered in lapose/cli/main.py.
+#: other sub-commands registered in pipeline/cli/main.py.
 ADDON_CLI = """import argparse, sys
-from lapose.cli import addon
+from pipeline.cli import addon
 parser = argparse.ArgumentParser(prog="lapose")
 addon.register(parser.add_subparsers(dest="command"))
 args = parser.parse_args(sys.argv[1:])

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.data.dataset import SampleConfig, SourceSpec, iter_test_images, make_sample, NocsSource
 from lapose.evaluation.baseline_pnp import crop_pixel_coords, solve_pnp_ransac
 from lapose.evaluation.metrics import METRIC_KEYS, evaluate_results

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.evaluation import evaluate_results
 from lapose.evaluation.synthetic import synthetic_results
 from lapose.formats.nocs_results import read_results, write_results_folder

@@ -35,7 +35,7 @@ def test_blender_review_example(tmp_path):
     out = _run(["bash", "examples/blender_review/run.sh", "examples/sample_sequence/poses_gt.jsonl", str(tmp_path)])
     assert "size at frame 0" in out
     assert (tmp_path / "preview.blend").is_file() and (tmp_path / "addon" / "lapose_studio-0.1.0.zip").is_file()
-    from lapose import api
+    from pipeline import api
 
     frames = api.read_poses(tmp_path / "corrected_poses.jsonl")
     mug = [i for i in frames[5].instances if i.category == "mug"][0]

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from lapose.formats.check_set import read_check_set
-from pipeline.run.detections import InstanceDetection
-from pipeline.run.inputs import read_image
+from lapose.formats.detections import InstanceDetection
+from lapose.formats.image import read_image
 
 REPO = Path(__file__).resolve().parents[2]
 CHECK_SET = REPO / "examples" / "real_photos" / "boxes.json"

@@ -4,7 +4,7 @@ import json
 import pytest
 import torch
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 
 
 def test_bench_model_tiny_json(capsys):
@@ -31,7 +31,7 @@ def test_bench_errors(capsys):
 def test_paper_gmacs_match_the_reference_counts():
     """Per-module GMACs of the paper preset vs the reference's counts (§10; variance head shares
     its upsampled context between the two calls, so 0.87 + 2×1.84 instead of 2×2.71)."""
-    from lapose.cli.bench import _count_macs
+    from pipeline.cli.bench import _count_macs
     from lapose.model.network import build_model
 
     model = build_model("paper", announce=False).eval()

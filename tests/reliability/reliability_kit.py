@@ -104,7 +104,7 @@ def assert_untouched(before: dict[str, str], after: dict[str, str], may_write: t
 # ---------------------------------------------------------------------------- the CLI
 def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
     """``lapose ARGV`` in this process: (exit code, stdout, stderr); argparse's SystemExit is caught."""
-    from lapose.cli.main import main
+    from pipeline.cli.main import main
 
     try:
         rc = main([str(a) for a in argv])

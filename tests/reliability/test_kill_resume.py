@@ -60,7 +60,7 @@ def test_result_kill_9_at_many_points_then_resume_is_byte_identical(tmp_path, ti
     rc, _, err = run_cli(["run", ws / "seq", "--out", reference, *common], capsys)
     assert rc == 0, err
 
-    cmd = [sys.executable, "-m", "lapose", "run", str(ws / "seq"), "--out", str(out), *map(str, common)]
+    cmd = [sys.executable, "-m", "pipeline", "run", str(ws / "seq"), "--out", str(out), *map(str, common)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     kills = []
     for point in KILL_POINTS:
@@ -97,7 +97,7 @@ def test_result_ctrl_c_then_resume(tmp_path, workspace_template, tiny_ckpt, caps
     """SIGINT: exit 130 with 'interrupted', manifest intact, --resume completes."""
     ws = copy_workspace(workspace_template, tmp_path / "ws")
     out = ws / "out"
-    cmd = [sys.executable, "-m", "lapose", "run", str(ws / "seq"), "--out", str(out), "--ckpt", tiny_ckpt,
+    cmd = [sys.executable, "-m", "pipeline", "run", str(ws / "seq"), "--out", str(out), "--ckpt", tiny_ckpt,
            "--detections", str(ws / "detections.json"), "--progress", "none", "--no-overlays",
            "--chunk-frames", "1", "--threads", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

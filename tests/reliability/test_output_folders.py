@@ -56,7 +56,7 @@ def test_foreign_output_folder_is_refused_untouched(case_id, setup, extra, needl
 @pytest.fixture(scope="module")
 def finished_template(workspace_template, tiny_ckpt, tmp_path_factory):
     """A workspace with a complete run in out/ (tiny model, 6 frames, overlays on), made once per module."""
-    from lapose.cli.main import main
+    from pipeline.cli.main import main
 
     ws = copy_workspace(workspace_template, tmp_path_factory.mktemp("finished") / "ws")
     assert main([str(a) for a in run_args(ws, tiny_ckpt, ws / "out")]) == 0

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from lapose.cli.main import build_parser, main
+from pipeline.cli.main import build_parser, main
 
 from batch_testdata import cut_sequence
 
@@ -199,7 +199,7 @@ def _kill_one_worker() -> list[int]:
 
 
 def _ray_batch(argv: list[str], **engine_options):
-    from lapose.cli.batch import batch_config_from_args
+    from pipeline.cli.batch import batch_config_from_args
     from pipeline.batch import run_batch
 
     return run_batch(batch_config_from_args(build_parser().parse_args(["batch", *argv])), progress="none",

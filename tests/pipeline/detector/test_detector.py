@@ -10,7 +10,7 @@ from pipeline.detector.data import DetectionDataset, find_prefixes, load_targets
 from pipeline.detector.inference import load_detector_checkpoint, save_detector_checkpoint
 from pipeline.detector.evaluate import evaluate_detector
 from pipeline.detector.train import TrainConfig, train_detector
-from pipeline.run.detections import InstanceDetection
+from lapose.formats.detections import InstanceDetection
 
 SMALL = DetectorConfig(backbone="mobilenet_v3_small", fpn_channels=16, returned_stages=2, min_size=64, max_size=128,
                        box_head=32, mask_layers=(16,), anchor_sizes=((8, 16), (16, 32), (32, 64)))
@@ -90,7 +90,7 @@ def test_coco_evaluation(tmp_path):
 
 
 def test_eval_detector_command(tmp_path, capsys):
-    from lapose.cli.main import main
+    from pipeline.cli.main import main
 
     _dataset(tmp_path / "data", n=4)
     save_detector_checkpoint(tmp_path / "d.pt", build_maskrcnn(SMALL).eval(), SMALL)
@@ -144,7 +144,7 @@ def test_checkpoint_round_trip_and_rejection(tmp_path):
 
 
 def test_lapose_run_with_detector(tmp_path, tiny_checkpoint, capsys):
-    from lapose.cli.main import main
+    from pipeline.cli.main import main
 
     model = build_maskrcnn(SMALL).eval()
     save_detector_checkpoint(tmp_path / "d.pt", model, SMALL)

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.formats import poses as P
 from pipeline.run.box_track import box_mask, check_box, follow_box
 

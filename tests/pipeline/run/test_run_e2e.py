@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.formats.nocs_results import read_results
 from lapose.formats.poses import read_poses, validate_with_jsonschema
 
@@ -106,7 +106,7 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, seq_factory, tiny
     assert main(_args(seq, ref_out, tiny_checkpoint, *base)) == 0
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    cmd = [sys.executable, "-m", "lapose", *_args(seq, out, tiny_checkpoint, *base)]
+    cmd = [sys.executable, "-m", "pipeline", *_args(seq, out, tiny_checkpoint, *base)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     killed_with = None
     deadline = time.time() + 600  # generous: the shared 2-core machine can be very busy

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.formats import nocs_dataset as nd
 from lapose.formats.poses import read_poses, validate_with_jsonschema
 from lapose.formats.world import read_world, validate_with_jsonschema as validate_world

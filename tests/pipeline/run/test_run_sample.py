@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.formats.poses import read_poses
 from pipeline.run.accuracy import pose_errors, summarise
 from pipeline.run.inputs import list_frames

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from synth_testkit import HAS_BPY, SMALL_CAMERA, small_config
 
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.formats import nocs_dataset as nd
 from pipeline.synth import appearance as looks
 from pipeline.synth.generate import GenerateConfig, ShapeLibrary, draw_scene, image_prefix

@@ -9,7 +9,7 @@ import pytest
 from synth_testkit import SMALL_CAMERA, small_config
 
 from lapose.categories import category
-from lapose.cli.main import main
+from pipeline.cli.main import main
 from lapose.formats import nocs_dataset as nd
 from lapose.geometry.boxes import mask_to_bbox
 from lapose.geometry.camera import depth_to_points
@@ -199,7 +199,7 @@ def test_killed_run_resumes_without_duplicates_or_gaps(tmp_path):
     from pipeline.synth.generate import PROGRESS_DIR, read_records
 
     out = tmp_path / "killed"
-    command = [sys.executable, "-m", "lapose", "data", "generate", "--out", str(out), "--images", "6",
+    command = [sys.executable, "-m", "pipeline", "data", "generate", "--out", str(out), "--images", "6",
                "--seed", "3", "--workers", "2", "--samples", "1", "--no-denoise", "--no-progress",
                "--intrinsics", "150,148,80.3,59.6,160,120"]
     process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

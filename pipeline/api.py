@@ -1,11 +1,11 @@
 """The public scripting facade of LaPose Studio: the few calls a user script needs (docs/api.md).
 
->>> from lapose import api
+>>> from pipeline import api
 >>> frames = api.read_poses("out/run/poses.jsonl")                      # doctest: +SKIP
 >>> summary = api.run_sequence("examples/sample_sequence", "out/run", gt_masks=True)  # doctest: +SKIP
 
 Every function is a thin wrapper over the module that owns the work (named in its docstring);
-no logic lives here.  ``import lapose.api`` is light: torch, bpy, cv2 and the generator are
+no logic lives here.  ``import pipeline.api`` is light: torch, bpy, cv2 and the generator are
 imported inside the functions that need them.  Units and frames are the project's
 (docs/conventions.md): metres, OpenCV camera frame (x right, y down, z forward), pixel
 centres at integers.
@@ -82,7 +82,7 @@ def estimate_poses(image_rgb: "np.ndarray", intrinsics: "Intrinsics | np.ndarray
 
 # ------------------------------------------------------------------------------ pipeline
 def _run_parser() -> argparse.ArgumentParser:
-    from lapose.cli import run as run_cli
+    from pipeline.cli import run as run_cli
 
     parser = argparse.ArgumentParser(prog="lapose")
     run_cli.register(parser.add_subparsers(dest="command"))
@@ -96,11 +96,11 @@ def run_sequence(input: str | os.PathLike, out: str | os.PathLike, **options: An
     e.g. ``gt_masks=True``, ``ckpt="model.pt"``, ``detections="dets.json"``, ``camera="camera.json"``,
     ``object_size=["mug.y=0.095"]``, ``smooth=2.0``, ``no_video=True``, ``overwrite=True``,
     ``progress="none"``, ``blend=True`` (also saves ``OUT/scene.blend``).  Unset options keep the CLI
-    defaults.  The options go through :func:`lapose.cli.run.config_from_args` (the CLI's own
+    defaults.  The options go through :func:`pipeline.cli.run.config_from_args` (the CLI's own
     validation) to :func:`pipeline.run.runner.run_pipeline`.  ``summary.failed`` lists frames
     that could not be processed.
     """
-    from lapose.cli import run as run_cli
+    from pipeline.cli import run as run_cli
     from pipeline.run.runner import run_pipeline
 
     args = _run_parser().parse_args(["run", os.fspath(input), "--out", os.fspath(out)])
@@ -131,9 +131,9 @@ def run_batch(sequences: Iterable[str | os.PathLike | tuple[str, str | os.PathLi
     batch``'s options under their argparse names, e.g. ``engine="ray"``, ``workers=2``,
     ``address="head:6379"``, ``gt_masks=True``, ``ckpt="model.pt"``, ``progress="none"``.
     ``report.ok`` is False when a sequence failed; ``report.table()`` is the printed summary.
-    Delegates to :func:`lapose.cli.batch.batch_config_from_args` and :func:`pipeline.batch.run_batch`.
+    Delegates to :func:`pipeline.cli.batch.batch_config_from_args` and :func:`pipeline.batch.run_batch`.
     """
-    from lapose.cli import batch as batch_cli
+    from pipeline.cli import batch as batch_cli
     from pipeline.batch import run_batch as run
 
     parser = argparse.ArgumentParser(prog="lapose")
@@ -195,7 +195,7 @@ def evaluate_results(records: Iterable[Mapping] | str | os.PathLike, out: str | 
 # ------------------------------------------------------------------------------ synthetic data
 def _scene_config(intrinsics, categories, **fields):
     from lapose.categories import CATEGORIES, category
-    from lapose.cli.data import parse_intrinsics
+    from pipeline.cli.data import parse_intrinsics
     from pipeline.synth.scene import SceneConfig
 
     if isinstance(intrinsics, str):
@@ -234,7 +234,7 @@ def generate_dataset(out: str | os.PathLike, images: int, seed: int = 0, split: 
 
 
 #: Sequence views come from a little higher and closer than single images, so that the whole
-#: camera path frames every object: the values ``lapose data sequence`` uses (lapose/cli/data.py;
+#: camera path frames every object: the values ``lapose data sequence`` uses (pipeline/cli/data.py;
 #: tests/test_api.py checks that both build the same config).
 _SEQUENCE_VIEW = {"elevation_deg": (28.0, 55.0), "distance_factor": (1.0, 1.08)}
 
@@ -267,8 +267,8 @@ def render_sequence(out: str | os.PathLike, frames: int, seed: int = 0, **option
 # ------------------------------------------------------------------------------ Blender
 def build_addon(out: str | os.PathLike, validate: bool = True):
     """Build (and validate) the Blender extension zip in ``out`` (``lapose addon build``); returns
-    the build result (``.zip_path``, ``.staging``).  Delegates to :func:`lapose.cli.addon.build_extension`."""
-    from lapose.cli.addon import build_extension
+    the build result (``.zip_path``, ``.staging``).  Delegates to :func:`pipeline.cli.addon.build_extension`."""
+    from pipeline.cli.addon import build_extension
 
     return build_extension(out, validate=validate)
 
@@ -277,7 +277,7 @@ def preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, proxy: str
                   preview_dir: str | os.PathLike | None = None, video: str | os.PathLike | None = None,
                   samples: int = 16) -> dict:
     """Save the AR-preview ``.blend`` of a ``poses.jsonl`` headless (``lapose addon scene``), optionally
-    rendering PNGs / an MP4.  ``proxy``: BOX | MESH.  Delegates to :func:`lapose.cli.addon.write_preview_scene`."""
-    from lapose.cli.addon import write_preview_scene
+    rendering PNGs / an MP4.  ``proxy``: BOX | MESH.  Delegates to :func:`pipeline.cli.addon.write_preview_scene`."""
+    from pipeline.cli.addon import write_preview_scene
 
     return write_preview_scene(poses, blend, proxy, preview_dir, video, samples)

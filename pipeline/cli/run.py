@@ -2,11 +2,20 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import os
 import sys
 
 from pathlib import Path
+
+from pipeline.cli.addon import write_preview_scene
+from pipeline.detector.evaluate import DEFAULT_MIN_SCORE, DetectorEvalConfig, format_report, run_detector_eval
+from pipeline.detector.train import TrainConfig, train_detector
+from pipeline.run.add_object import AddObjectConfig, add_object
+from pipeline.run import runner
+from pipeline.run.runner import RunConfig, run_pipeline
+from pipeline.run.scale import parse_object_sizes, parse_track_sizes
 
 SAMPLE_SEQUENCE = Path(__file__).resolve().parents[2] / "examples" / "sample_sequence"
 SAMPLE_OUT = "out/sample_run"
@@ -161,11 +170,6 @@ def _setup_logging() -> None:
 
 def config_from_args(args: argparse.Namespace):
     """Build a RunConfig from parsed arguments (``run_pipeline`` validates it before any work)."""
-    from pipeline.run.runner import RunConfig
-    from pipeline.run.scale import parse_object_sizes, parse_track_sizes
-
-    from pipeline.detector.evaluate import DEFAULT_MIN_SCORE
-
     min_score = args.min_score if args.min_score is not None else (
         0.0 if args.detections or args.gt_masks else DEFAULT_MIN_SCORE)
     return RunConfig(
@@ -189,8 +193,6 @@ def _set_threads(threads: int | None) -> None:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from pipeline.run.runner import run_pipeline
-
     _setup_logging()
     _set_threads(args.threads)
     sample = args.input is None or Path(args.input).resolve() == SAMPLE_SEQUENCE
@@ -201,10 +203,9 @@ def run_command(args: argparse.Namespace) -> int:
         args.input = str(SAMPLE_SEQUENCE)
         args.out = args.out or SAMPLE_OUT
         args.blend = True
-        from pipeline.run.runner import DEFAULT_DETECTOR_CHECKPOINTS
 
         if not (args.detections or args.detector or args.gt_masks) and \
-                not any(p.is_file() for p in DEFAULT_DETECTOR_CHECKPOINTS):
+                not any(p.is_file() for p in runner.DEFAULT_DETECTOR_CHECKPOINTS):
             logging.getLogger("lapose.run").info("no bundled detector: using the sample's ground-truth masks")
             args.gt_masks = True
         if os.path.normpath(args.out) == os.path.normpath(SAMPLE_OUT) and \
@@ -226,13 +227,10 @@ def run_command(args: argparse.Namespace) -> int:
 
 def write_blend(out: str) -> str | None:
     """Save OUT/scene.blend with the add-on's AR-preview scene; a missing bpy is reported, not fatal."""
-    import importlib.util
-
     log = logging.getLogger("lapose.run")
     if importlib.util.find_spec("bpy") is None:  # a probe that does not start Blender (user folders untouched)
         log.warning("bpy is not installed: skipping OUT/scene.blend (pip install bpy, or `lapose addon scene`)")
         return None
-    from lapose.cli.addon import write_preview_scene
 
     target = os.path.join(out, "scene.blend")
     write_preview_scene(os.path.join(out, "poses.jsonl"), target)
@@ -240,8 +238,6 @@ def write_blend(out: str) -> str | None:
 
 
 def train_detector_command(args: argparse.Namespace) -> int:
-    from pipeline.detector.train import TrainConfig, train_detector
-
     _setup_logging()
     _set_threads(args.threads)
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
@@ -254,8 +250,6 @@ def train_detector_command(args: argparse.Namespace) -> int:
 
 
 def eval_detector_command(args: argparse.Namespace) -> int:
-    from pipeline.detector.evaluate import DEFAULT_MIN_SCORE, DetectorEvalConfig, format_report, run_detector_eval
-
     _set_threads(args.threads)
     cfg = DetectorEvalConfig(ckpt=args.ckpt, data=args.data, out=args.out,
                              min_score=DEFAULT_MIN_SCORE if args.min_score is None else args.min_score,
@@ -279,8 +273,6 @@ def parse_box(text: str) -> tuple[float, float, float, float]:
 
 
 def add_object_command(args: argparse.Namespace) -> int:
-    from pipeline.run.add_object import AddObjectConfig, add_object
-
     _setup_logging()
     _set_threads(args.threads)
     cfg = AddObjectConfig(poses=args.poses, frame=args.frame, box=parse_box(args.box), category=args.category,

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from lapose.data.dataset import SourceSpec
+
 
 def parse_mix(text: str | None, n_sources: int) -> list[float]:
     """``--mix`` ``3:1`` (or ``3,1``; a single number R means R:1 for two sources) → one weight per source."""
@@ -74,17 +76,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "grad clip 5); writes OUT/model.pt.")
     p.add_argument("--preset", default="small", help="model preset: paper, small or tiny (default small)")
     p.add_argument("--ablation", default=None, help="paper ablation row A-G on top of the preset")
-    p.add_argument("--init", default=None,
-                   help="start from this pose checkpoint (fine-tuning; its architecture is kept when its preset "
-                        "is --preset)")
-    p.add_argument("--init-partial", action="store_true",
-                   help="with --init: load the tensors whose name and shape match; new or changed modules (e.g. "
-                        "another --size-head) start fresh")
-    p.add_argument("--size-head", choices=("both", "conv", "geometry"), default=None,
-                   help="size head input: both/conv = pooled stream features (paper/official code), geometry = a "
-                        "conv net on the NOCS/PnP maps (default: the preset's or the --init checkpoint's)")
-    p.add_argument("--snapshot-every", type=int, default=None, metavar="EPOCHS",
-                   help="also write OUT/snapshots/step_NNNNNNN.pt every this many epochs (learning curves)")
+    p.add_argument("--init", default=None, help="start from this pose checkpoint (fine-tuning; same architecture)")
     p.add_argument("--dino-weights", default=None, help="local DINOv2 weights file (the stream is then frozen)")
     p.add_argument("--conv-weights", default=None, help="local ConvNeXt weights file")
     _common(p)
@@ -99,7 +91,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _config(args):
-    from lapose.data.dataset import SourceSpec
     from lapose.training import OptimConfig, TrainConfig
 
     if args.threads:
@@ -115,9 +106,7 @@ def _config(args):
                        dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
                        augment=not args.no_augment, dzi=not args.no_dzi, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
                        precision=args.precision, progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
-                       time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min,
-                       init_partial=getattr(args, "init_partial", False), size_head=getattr(args, "size_head", None),
-                       snapshot_every=getattr(args, "snapshot_every", None))
+                       time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min)
 
 
 def _report(result) -> None:

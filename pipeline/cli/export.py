@@ -2,7 +2,7 @@
 
 The Blender add-on builds the scene (``blender_io.import_poses``, the same as File > Import) and
 ships it with Blender's own USD / glTF exporters (``addon/ar_export.py``); this command only runs
-that headless through :func:`lapose.cli.addon.addon_session`.  See docs/ar_viewers.md.
+that headless through :func:`pipeline.cli.addon.addon_session`.  See docs/ar_viewers.md.
 """
 from __future__ import annotations
 
@@ -10,7 +10,9 @@ import argparse
 import os
 from pathlib import Path
 
-from lapose.cli.main import CommandError
+from lapose.formats.poses import read_poses
+from pipeline.cli.addon import addon_session
+from pipeline.cli.main import CommandError
 
 FORMAT_SUFFIXES = {"usdz": ".usdz", "glb": ".glb"}
 
@@ -41,8 +43,6 @@ def poses_for(path: str) -> str:
 
 def check_poses(path: str) -> int:
     """Validate the poses file before Blender starts; returns its number of object instances."""
-    from lapose.formats.poses import read_poses
-
     if not os.path.isfile(path):
         raise FileNotFoundError(f"poses file not found: {path}")
     frames = read_poses(path)  # PoseFormatError (a ValueError) names the line and the field, e.g. a missing K
@@ -82,7 +82,6 @@ def export_for_ar(poses: str | os.PathLike, out: str | os.PathLike, fmt: str | N
         import bpy  # noqa: F401 - probe only
     except ImportError as exc:
         raise CommandError("`lapose export` needs the bpy module (pip install -c constraints.txt bpy)") from exc
-    from lapose.cli.addon import addon_session
 
     with addon_session() as ext:
         import bpy  # noqa: PLC0415

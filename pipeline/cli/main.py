@@ -11,16 +11,16 @@ from lapose import __version__
 
 #: Sub-command modules, in the order they appear in ``lapose --help``.
 COMMAND_MODULES: tuple[str, ...] = (
-    "lapose.cli.info",
-    "lapose.cli.data",
-    "lapose.cli.addon",
-    "lapose.cli.run",
-    "lapose.cli.export",
-    "lapose.cli.batch",
-    "lapose.cli.metrics",
-    "lapose.cli.train",
-    "lapose.cli.eval",
-    "lapose.cli.bench",
+    "pipeline.cli.info",
+    "pipeline.cli.data",
+    "pipeline.cli.addon",
+    "pipeline.cli.run",
+    "pipeline.cli.export",
+    "pipeline.cli.batch",
+    "pipeline.cli.metrics",
+    "pipeline.cli.train",
+    "pipeline.cli.eval",
+    "pipeline.cli.bench",
 )
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 import argparse
 import copy
 
-from lapose.cli.run import _set_threads, _setup_logging, add_run_options, config_from_args
+from pipeline.batch import BatchConfig, parse_sequence, read_sequence_list, run_batch
+from pipeline.cli.run import _set_threads, _setup_logging, add_run_options, config_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -35,8 +36,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def batch_config_from_args(args: argparse.Namespace):
     """The :class:`pipeline.batch.BatchConfig` of parsed ``lapose batch`` arguments (ValueError on bad ones)."""
-    from pipeline.batch import BatchConfig, parse_sequence, read_sequence_list
-
     sequences = [parse_sequence(s) for s in args.sequences]
     if args.sequence_list:
         sequences += read_sequence_list(args.sequence_list)
@@ -48,8 +47,6 @@ def batch_config_from_args(args: argparse.Namespace):
 
 
 def batch_command(args: argparse.Namespace) -> int:
-    from pipeline.batch import run_batch
-
     _setup_logging()
     if args.engine == "local":
         _set_threads(args.threads)

@@ -5,6 +5,10 @@ import argparse
 import json
 from pathlib import Path
 
+from lapose.evaluation.eval_model import EvalConfig, evaluate_model
+from lapose.evaluation.metrics import format_table
+from pipeline.cli.train import parse_frame_size
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -34,10 +38,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args) -> int:
-    from lapose.cli.train import parse_frame_size
-    from lapose.evaluation.eval_model import EvalConfig, evaluate_model
-    from lapose.evaluation.metrics import format_table
-
     if args.threads:
         import torch
 

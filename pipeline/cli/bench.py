@@ -13,6 +13,8 @@ import os
 import statistics
 import time
 
+from lapose.model.config import preset
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("bench", help="benchmarks (model: parameters, GMACs, objects/s)")
@@ -80,7 +82,6 @@ def benchmark_model(preset_name: str, batch: int = 16, device: str = "cpu", runs
     """The benchmark figures as a JSON-serialisable dict (see module docstring)."""
     import torch
 
-    from lapose.model.config import preset
     from lapose.model.inference import resolve_device
     from lapose.model.network import build_model
     from lapose.model.scale_net import ScaleNet

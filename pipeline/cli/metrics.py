@@ -5,6 +5,10 @@ import argparse
 import sys
 import time
 
+from lapose.evaluation.metrics import LAPOSE, MetricsConfig, evaluate_and_write, format_table
+from lapose.formats.atomic import check_output_folder
+from lapose.formats.nocs_results import convention_warnings, read_results
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -24,11 +28,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lapose.evaluation.metrics import LAPOSE, MetricsConfig, evaluate_and_write, format_table
-    from lapose.formats.nocs_results import convention_warnings, read_results
-
-    from lapose.formats.atomic import check_output_folder
-
     start = time.perf_counter()
     check_output_folder(args.out, "--out")
     records = read_results(args.results)

@@ -8,19 +8,21 @@ import argparse
 import json
 import os
 
+from lapose.categories import CATEGORIES, category
+from lapose.formats.nocs_dataset import read_camera
+from lapose.geometry.camera import CAMERA25, REAL275, Intrinsics
+from pipeline.cli.main import CommandError
+from pipeline.synth.prepare import prepare_dataset
+
 
 def parse_intrinsics(text: str):
     """``real275`` | ``camera25`` | ``fx,fy,cx,cy,width,height`` | path to a camera.json → Intrinsics."""
-    from lapose.geometry.camera import CAMERA25, REAL275, Intrinsics
-
     key = text.strip().lower()
     if key == "real275":
         return REAL275
     if key == "camera25":
         return CAMERA25
     if os.path.isfile(text):
-        from lapose.formats.nocs_dataset import read_camera
-
         return read_camera(text)
     parts = text.split(",")
     if len(parts) == 6:
@@ -149,7 +151,6 @@ def _list_images(folder: str | None) -> tuple[str, ...]:
 def _user_errors(function):
     """Show the generator's user-facing errors as ``lapose: error: ...`` (exit 2), not as tracebacks."""
     def wrapper(args) -> int:
-        from lapose.cli.main import CommandError
         from pipeline.synth.generate import GeneratorError
 
         try:
@@ -162,7 +163,6 @@ def _user_errors(function):
 
 @_user_errors
 def run_generate(args) -> int:
-    from lapose.categories import CATEGORIES, category
     from pipeline.synth.generate import GenerateConfig, generate
     from pipeline.synth.scene import SceneConfig
 
@@ -190,7 +190,6 @@ def run_sequence(args) -> int:
     from pipeline.synth.sequence import SequenceConfig, render_sequence
 
     # Views from a little higher and closer than single images: the whole path must frame every object.
-    from lapose.categories import CATEGORIES, category
 
     cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=args.objects,
@@ -207,8 +206,6 @@ def run_sequence(args) -> int:
 
 
 def run_prepare(args) -> int:
-    from pipeline.synth.prepare import prepare_dataset
-
     intrinsics = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     summary = prepare_dataset(args.data, split=args.split, overwrite=args.overwrite, progress=not args.no_progress,
                               intrinsics=intrinsics)

@@ -2,9 +2,13 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata as md
 import json
 import os
 import platform
+
+from lapose import __version__
+from lapose.model.config import PRESETS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -15,10 +19,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def collect() -> dict:
     """Environment facts as a JSON-serialisable dict."""
-    import importlib.metadata as md
-
-    from lapose import __version__
-
     def version(dist: str) -> str | None:
         try:
             return md.version(dist)
@@ -43,12 +43,7 @@ def collect() -> dict:
     except ImportError:
         info["cuda_available"] = False
         info["gpus"] = []
-    try:
-        from lapose.model.config import PRESETS
-
-        info["presets"] = sorted(PRESETS)
-    except ImportError:
-        info["presets"] = []
+    info["presets"] = sorted(PRESETS)
     return info
 
 

@@ -20,11 +20,16 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from lapose.cli.main import CommandError
+import numpy as np
+
+import lapose
+from lapose.categories import CATEGORIES
+from pipeline.cli.main import CommandError
 
 EXTENSION_DIR = "lapose_studio"
 VENDOR_DIR = "_lapose"
@@ -48,8 +53,6 @@ class BuildResult:
 
 def repo_root() -> Path:
     """The source checkout holding ``addon/`` and ``blender_manifest.toml``."""
-    import lapose
-
     root = Path(lapose.__file__).resolve().parent.parent
     if not (root / "addon" / "__init__.py").is_file() or not (root / "blender_manifest.toml").is_file():
         raise CommandError(f"{root} is not a LaPose Studio source checkout (needs addon/ and blender_manifest.toml)")
@@ -111,9 +114,6 @@ def write_proxy_meshes(path: Path) -> bool:
         from pipeline.synth import shapes
     except Exception:  # noqa: BLE001 - trimesh or the generator missing: fall back, report it
         return False
-    import numpy as np
-
-    from lapose.categories import CATEGORIES
 
     arrays = {}
     for name in CATEGORIES:
@@ -219,8 +219,6 @@ def addon_session():
     thumbnail cache) point at the temporary folder for the duration (:func:`blender_user_folders`),
     so nothing outside the caller's outputs is written.
     """
-    import tempfile
-
     with tempfile.TemporaryDirectory(prefix="lapose-addon-") as tmp, blender_user_folders(Path(tmp) / "user"):
         import bpy  # noqa: PLC0415 - bpy on demand; it puts addon_utils on sys.path
         import addon_utils  # noqa: PLC0415

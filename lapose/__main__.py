@@ -1,5 +1,0 @@
-import sys
-
-from lapose.cli.main import main
-
-sys.exit(main())
