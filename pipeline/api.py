@@ -12,7 +12,6 @@ centres at integers.
 """
 from __future__ import annotations
 
-import argparse
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
@@ -24,6 +23,7 @@ if TYPE_CHECKING:  # for annotations only; never imported at run time here
     from lapose.geometry.camera import Intrinsics
     from lapose.model.inference import Detection, PoseEstimator, PoseResult
     from pipeline.batch import BatchReport
+    from pipeline.run.config import RunConfig
     from pipeline.run.runner import RunSummary
 
 __all__ = ["load_estimator", "estimate_poses", "run_sequence", "run_batch", "read_poses", "write_poses", "read_camera",
@@ -32,12 +32,12 @@ __all__ = ["load_estimator", "estimate_poses", "run_sequence", "run_batch", "rea
 
 # ------------------------------------------------------------------------------ model
 def load_estimator(ckpt: str | os.PathLike | None = None, scale_ckpt: str | os.PathLike | None = None,
-                   device: str = "cpu", batch_size: int = 16) -> "PoseEstimator":
+                   device: str = "auto", batch_size: int = 16) -> "PoseEstimator":
     """Load a :class:`lapose.model.inference.PoseEstimator`.
 
     ``ckpt`` None means the bundled model (``models/lapose_default.pt`` …, the same files
     ``lapose run`` looks for, together with its bundled scale net); without one a ``ValueError``
-    says so.  ``device``: ``"cpu"`` or ``"cuda[:N]"``.  Delegates to
+    says so.  ``device``: ``"auto"`` (a visible CUDA GPU, else the CPU), ``"cpu"`` or ``"cuda[:N]"``.  Delegates to
     :func:`pipeline.run.runner.resolve_checkpoint` and :func:`pipeline.run.runner.load_estimator`.
     """
     from pipeline.run import runner
@@ -81,46 +81,41 @@ def estimate_poses(image_rgb: "np.ndarray", intrinsics: "Intrinsics | np.ndarray
 
 
 # ------------------------------------------------------------------------------ pipeline
-def _run_parser() -> argparse.ArgumentParser:
-    from pipeline.cli import run as run_cli
-
-    parser = argparse.ArgumentParser(prog="lapose")
-    run_cli.register(parser.add_subparsers(dest="command"))
-    return parser
+def _refuse_threads(options: Mapping[str, Any], caller: str) -> None:
+    if "threads" in options:
+        raise ValueError(f"{caller}: set torch threads in your script (torch.set_num_threads), not threads=")
 
 
-def run_sequence(input: str | os.PathLike, out: str | os.PathLike, **options: Any) -> "RunSummary":
+def run_sequence(input: "str | os.PathLike | RunConfig", out: str | os.PathLike | None = None,
+                 **options: Any) -> "RunSummary":
     """``lapose run INPUT --out OUT`` from Python; returns the :class:`pipeline.run.runner.RunSummary`.
 
-    ``options`` are ``lapose run``'s options under their argparse names (long flag, ``-`` → ``_``):
-    e.g. ``gt_masks=True``, ``ckpt="model.pt"``, ``detections="dets.json"``, ``camera="camera.json"``,
-    ``object_size=["mug.y=0.095"]``, ``smooth=2.0``, ``no_video=True``, ``overwrite=True``,
-    ``progress="none"``, ``blend=True`` (also saves ``OUT/scene.blend``).  Unset options keep the CLI
-    defaults.  The options go through :func:`pipeline.cli.run.config_from_args` (the CLI's own
-    validation) to :func:`pipeline.run.runner.run_pipeline`.  ``summary.failed`` lists frames
-    that could not be processed.
+    ``input`` is the frames (folder, video, glob) with ``out`` and ``options``, or a ready
+    :class:`pipeline.run.config.RunConfig`.  ``options`` are ``lapose run``'s options under their long
+    names (``-`` → ``_``): e.g. ``gt_masks=True``, ``ckpt="model.pt"``, ``detections="dets.json"``,
+    ``camera="camera.json"``, ``object_size=["mug.y=0.095"]``, ``smooth=2.0``, ``no_video=True``,
+    ``overwrite=True``, ``progress="none"``, ``blend=True`` (also saves ``OUT/scene.blend``); unset ones keep
+    the command's defaults (:meth:`~pipeline.run.config.RunConfig.from_options`).  The config is validated
+    before any work (:func:`pipeline.run.runner.run_pipeline`).  ``summary.failed`` lists frames that
+    could not be processed.
     """
-    from pipeline.cli import run as run_cli
+    from pipeline.extension import write_run_blend
+    from pipeline.run.config import RunConfig
     from pipeline.run.runner import run_pipeline
 
-    args = _run_parser().parse_args(["run", os.fspath(input), "--out", os.fspath(out)])
-    _set_options(args, options, "run_sequence", {"input", "out"})
-    summary = run_pipeline(run_cli.config_from_args(args))
-    if args.blend and summary.done:
-        run_cli.write_blend(os.fspath(out))
+    _refuse_threads(options, "run_sequence")
+    if isinstance(input, RunConfig):
+        if out is not None or options:
+            raise ValueError("run_sequence: give a RunConfig alone, or INPUT, OUT and options")
+        config = input
+    else:
+        if out is None:
+            raise ValueError("run_sequence: out= is required (the folder that receives every output)")
+        config = RunConfig.from_options(os.fspath(input), os.fspath(out), **options)
+    summary = run_pipeline(config)
+    if config.blend and summary.done:
+        write_run_blend(config.out)
     return summary
-
-
-def _set_options(args: argparse.Namespace, options: Mapping[str, Any], caller: str, positional: set[str]) -> None:
-    """Put keyword ``options`` on parsed CLI ``args`` (their argparse names), refusing unknown ones."""
-    known = set(vars(args)) - {"command", "func"} - positional
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise ValueError(f"{caller}: unknown option(s) {', '.join(unknown)}; expected some of {', '.join(sorted(known))}")
-    for name, value in options.items():
-        setattr(args, name, value)
-    if getattr(args, "threads", None) is not None:
-        raise ValueError(f"{caller}: set torch threads in your script (torch.set_num_threads), not threads=")
 
 
 def run_batch(sequences: Iterable[str | os.PathLike | tuple[str, str | os.PathLike]], out: str | os.PathLike,
@@ -128,20 +123,17 @@ def run_batch(sequences: Iterable[str | os.PathLike | tuple[str, str | os.PathLi
     """``lapose batch SEQUENCES --out OUT`` from Python; returns the :class:`pipeline.batch.BatchReport`.
 
     ``sequences``: paths (named after their folder) or ``(name, path)`` pairs.  ``options``: ``lapose
-    batch``'s options under their argparse names, e.g. ``engine="ray"``, ``workers=2``,
+    batch``'s options under their long names, e.g. ``engine="ray"``, ``workers=2``,
     ``address="head:6379"``, ``gt_masks=True``, ``ckpt="model.pt"``, ``progress="none"``.
     ``report.ok`` is False when a sequence failed; ``report.table()`` is the printed summary.
-    Delegates to :func:`pipeline.cli.batch.batch_config_from_args` and :func:`pipeline.batch.run_batch`.
+    Delegates to :meth:`pipeline.batch.BatchConfig.from_options` and :func:`pipeline.batch.run_batch`.
     """
-    from pipeline.cli import batch as batch_cli
+    from pipeline.batch import BatchConfig
     from pipeline.batch import run_batch as run
 
-    parser = argparse.ArgumentParser(prog="lapose")
-    batch_cli.register(parser.add_subparsers(dest="command"))
-    items = [f"{s[0]}={os.fspath(s[1])}" if isinstance(s, tuple) else os.fspath(s) for s in sequences]
-    args = parser.parse_args(["batch", *items, "--out", os.fspath(out)])
-    _set_options(args, options, "run_batch", {"sequences", "out"})
-    return run(batch_cli.batch_config_from_args(args), progress=args.progress)
+    _refuse_threads(options, "run_batch")
+    config = BatchConfig.from_options(list(sequences), os.fspath(out), **options)
+    return run(config, progress=config.run.progress)
 
 
 # ------------------------------------------------------------------------------ files
@@ -195,7 +187,7 @@ def evaluate_results(records: Iterable[Mapping] | str | os.PathLike, out: str | 
 # ------------------------------------------------------------------------------ synthetic data
 def _scene_config(intrinsics, categories, **fields):
     from lapose.categories import CATEGORIES, category
-    from pipeline.cli.data import parse_intrinsics
+    from lapose.formats.nocs_dataset import parse_intrinsics
     from pipeline.synth.scene import SceneConfig
 
     if isinstance(intrinsics, str):
@@ -233,12 +225,6 @@ def generate_dataset(out: str | os.PathLike, images: int, seed: int = 0, split: 
     return generate(generate_config(out, images, seed, split, **options))
 
 
-#: Sequence views come from a little higher and closer than single images, so that the whole
-#: camera path frames every object: the values ``lapose data sequence`` uses (pipeline/cli/data.py;
-#: tests/test_api.py checks that both build the same config).
-_SEQUENCE_VIEW = {"elevation_deg": (28.0, 55.0), "distance_factor": (1.0, 1.08)}
-
-
 def sequence_config(out: str | os.PathLike, frames: int, seed: int = 0, *, path: str = "handheld",
                     objects: int = 4, sweep_deg: float = 70.0, split: str = "test", quality: str = "balanced",
                     categories: Sequence[str] | None = None, intrinsics: "str | Intrinsics" = "real275",
@@ -246,10 +232,10 @@ def sequence_config(out: str | os.PathLike, frames: int, seed: int = 0, *, path:
     """The :class:`pipeline.synth.sequence.SequenceConfig` that ``lapose data sequence`` builds for
     the same options (``path``: handheld | orbit; ``sweep_deg``: azimuth covered, degrees)."""
     from pipeline.synth.render import render_preset
-    from pipeline.synth.sequence import SequenceConfig
+    from pipeline.synth.sequence import SEQUENCE_VIEW, SequenceConfig
 
     scene = _scene_config(intrinsics, categories, min_objects=objects, max_objects=objects, max_distractors=0,
-                          **_SEQUENCE_VIEW)
+                          **SEQUENCE_VIEW)
     return SequenceConfig(out=os.fspath(out), frames=frames, seed=seed, path=path, sweep_deg=sweep_deg,
                           objects=objects, split=split, workers=workers, render=render_preset(quality),
                           scene=scene, progress=progress)
@@ -267,8 +253,8 @@ def render_sequence(out: str | os.PathLike, frames: int, seed: int = 0, **option
 # ------------------------------------------------------------------------------ Blender
 def build_addon(out: str | os.PathLike, validate: bool = True):
     """Build (and validate) the Blender extension zip in ``out`` (``lapose addon build``); returns
-    the build result (``.zip_path``, ``.staging``).  Delegates to :func:`pipeline.cli.addon.build_extension`."""
-    from pipeline.cli.addon import build_extension
+    the build result (``.zip_path``, ``.staging``).  Delegates to :func:`pipeline.extension.build_extension`."""
+    from pipeline.extension import build_extension
 
     return build_extension(out, validate=validate)
 
@@ -277,7 +263,7 @@ def preview_scene(poses: str | os.PathLike, blend: str | os.PathLike, proxy: str
                   preview_dir: str | os.PathLike | None = None, video: str | os.PathLike | None = None,
                   samples: int = 16) -> dict:
     """Save the AR-preview ``.blend`` of a ``poses.jsonl`` headless (``lapose addon scene``), optionally
-    rendering PNGs / an MP4.  ``proxy``: BOX | MESH.  Delegates to :func:`pipeline.cli.addon.write_preview_scene`."""
-    from pipeline.cli.addon import write_preview_scene
+    rendering PNGs / an MP4.  ``proxy``: BOX | MESH.  Delegates to :func:`pipeline.extension.write_preview_scene`."""
+    from pipeline.extension import write_preview_scene
 
     return write_preview_scene(poses, blend, proxy, preview_dir, video, samples)

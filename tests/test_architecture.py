@@ -19,7 +19,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.cli.addon import VENDORED
+from pipeline.extension import VENDORED
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("lapose", "pipeline", "addon")
@@ -206,7 +206,7 @@ def test_no_import_cycle_between_sub_packages():
 
 def test_argparse_only_in_the_command_line():
     outside = [f"{i.where}: {i.source}" for i in IMPORTS if i.target == "argparse"
-               and _root(i.source) == "lapose"]
+               and not i.source.startswith("pipeline.cli")]
     assert outside == []
 
 
@@ -234,6 +234,11 @@ def test_imports_sit_at_module_top_unless_heavy():
     assert lazy == []
 
 
+def test_nothing_below_the_command_line_imports_it():
+    assert [f"{i.where}: {i.target}" for i in IMPORTS if i.target.startswith("pipeline.cli")
+            and not i.source.startswith(("pipeline.cli", "pipeline.__main__"))] == []
+
+
 def test_the_command_line_loads_no_heavy_module_at_start():
     """``lapose --help`` imports every ``pipeline.cli`` module (the sub-commands register themselves)."""
     heavy = _heavy_modules()
@@ -245,4 +250,4 @@ def test_the_command_line_loads_no_heavy_module_at_start():
         reachable.add(module)
         todo += [i.target for i in IMPORTS if i.source == module and i.top and i.target in MODULES]
     assert sorted(reachable & heavy) == []
-    assert not [i for i in IMPORTS if i.source in reachable and i.top and _root(i.target) in HEAVY]
+    assert not [i for i in IMPORTS if i.source in reachable and i.top and not i.type_only and _root(i.target) in HEAVY]

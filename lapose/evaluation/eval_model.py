@@ -31,6 +31,7 @@ from lapose.categories import CATEGORIES
 from lapose.data.crop import IMAGENET_MEAN, IMAGENET_STD
 from lapose.data.dataset import (NocsSource, SampleConfig, SourceSpec, collate, detection_sample, iter_test_images,
                                  make_sample)
+from lapose.device import resolve_device
 from lapose.evaluation.baseline_pnp import PnPConfig, solve_pnp_ransac
 from lapose.evaluation.curves import plot_ap_curves
 from lapose.evaluation.metrics import atomic_write_json, evaluate_results, write_metrics
@@ -199,7 +200,6 @@ def evaluate_model(config: EvalConfig) -> dict:
     import torch
 
     from lapose.model.checkpoint import load_checkpoint, load_scale_checkpoint
-    from lapose.device import resolve_device
 
 
     check_output_folder(config.out, "--out")  # before the model loads: a bad --out is a user error, not a late crash

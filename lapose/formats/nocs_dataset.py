@@ -36,7 +36,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from ..geometry.camera import Intrinsics
+from ..geometry.camera import CAMERA25, REAL275, Intrinsics
 from ..geometry.nocs import decode_coord_png, encode_coord_png
 from .atomic import atomic_write_bytes, atomic_write_text
 from .safe_pickle import UnsafePickleError, load_pickle
@@ -105,6 +105,28 @@ def read_image_camera(prefix: str | os.PathLike, default: Intrinsics | None = No
     (the root's ``camera.json``, read by the caller once per dataset)."""
     path = os.fspath(prefix) + IMAGE_CAMERA_SUFFIX
     return read_camera(path) if os.path.exists(path) else default
+
+
+def parse_intrinsics(text: str) -> Intrinsics:
+    """``real275`` | ``camera25`` | ``fx,fy,cx,cy,width,height`` | path to a camera.json → Intrinsics."""
+    key = text.strip().lower()
+    if key == "real275":
+        return REAL275
+    if key == "camera25":
+        return CAMERA25
+    if os.path.isfile(text):
+        return read_camera(text)
+    parts = text.split(",")
+    if len(parts) == 6:
+        try:
+            fx, fy, cx, cy = (float(p) for p in parts[:4])
+            width, height = int(parts[4]), int(parts[5])
+        except ValueError:
+            pass
+        else:
+            return Intrinsics(fx, fy, cx, cy, width, height)
+    raise ValueError(f"intrinsics {text!r}: expected real275, camera25, 'fx,fy,cx,cy,width,height' "
+                     f"or a camera.json file")
 
 
 def read_camera(path: str | os.PathLike) -> Intrinsics:

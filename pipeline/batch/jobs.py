@@ -16,12 +16,18 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from pipeline.run.manifest import MANIFEST_NAME, RunManifest, RunStateError, atomic_write_json, config_hash
-from pipeline.run.runner import PreparedRun, RunConfig, RunSummary, prepare_run
+from pipeline.run.config import RUN_OPTIONS, RunConfig
+from pipeline.run.runner import PreparedRun, RunSummary, prepare_run
 
 BATCH_MANIFEST = "batch.json"
 BATCH_FORMAT = "lapose-batch-manifest"
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 ENGINES = ("local", "ray")
+#: ``lapose batch``'s own options (besides SEQUENCES and --out), with their defaults.
+BATCH_OPTIONS = {"sequence_list": None, "engine": "local", "workers": None, "address": None, "cpus_per_worker": 1.0,
+                 "gpus_per_worker": None}
+#: ``lapose run`` options that describe one sequence, so not options of a batch (a batch always resumes).
+PER_SEQUENCE_OPTIONS = ("detections", "blend", "resume")
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,27 @@ class BatchConfig:
     address: str | None = None
     cpus_per_worker: float = 1.0
     gpus_per_worker: float | None = None
+
+
+    @classmethod
+    def from_options(cls, sequences, out: str, **options) -> "BatchConfig":
+        """The config of ``lapose batch SEQUENCES --out OUT`` with ``options`` under the command's long
+        names: :data:`BATCH_OPTIONS` and the ``lapose run`` options (:data:`pipeline.run.config.RUN_OPTIONS`)
+        but the per-sequence ones.  ``sequences``: ``[NAME=]PATH`` strings or ``(name, path)`` pairs."""
+        run_names = [n for n in RUN_OPTIONS if n not in PER_SEQUENCE_OPTIONS]
+        unknown = sorted(set(options) - set(BATCH_OPTIONS) - set(run_names))
+        if unknown:
+            raise ValueError(f"unknown option(s) {', '.join(unknown)}; expected some of "
+                             f"{', '.join([*BATCH_OPTIONS, *run_names])}")
+        own = {**BATCH_OPTIONS, **{k: v for k, v in options.items() if k in BATCH_OPTIONS}}
+        items = [f"{s[0]}={os.fspath(s[1])}" if isinstance(s, tuple) else os.fspath(s) for s in sequences]
+        parsed = [parse_sequence(s) for s in items]
+        if own["sequence_list"]:
+            parsed += read_sequence_list(own["sequence_list"])
+        run = RunConfig.from_options("<per sequence>", out, resume=True,
+                                     **{k: v for k, v in options.items() if k not in BATCH_OPTIONS})
+        return cls(tuple(parsed), out, run, engine=own["engine"], workers=own["workers"], address=own["address"],
+                   cpus_per_worker=own["cpus_per_worker"], gpus_per_worker=own["gpus_per_worker"])
 
 
 @dataclass(frozen=True)

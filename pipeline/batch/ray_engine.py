@@ -174,6 +174,13 @@ def default_workers(cpus_per_worker: float, gpus_per_worker: float) -> int:
     return max(1, n)
 
 
+def _default_gpus(ray, device: str) -> float:
+    """GPUs per actor when not given: one for ``cuda[:N]``, and for ``auto`` when the cluster has GPUs."""
+    if device.startswith("cuda"):
+        return 1.0
+    return 1.0 if device == "auto" and ray.cluster_resources().get("GPU", 0) > 0 else 0.0
+
+
 # ------------------------------------------------------------------------------------ the engine
 def run_ray(cfg: BatchConfig, jobs: list[SequenceJob], preps: list[PreparedRun], report: BatchReport,
             progress: str = "auto", estimator_factory: Callable | None = None,
@@ -186,8 +193,7 @@ def run_ray(cfg: BatchConfig, jobs: list[SequenceJob], preps: list[PreparedRun],
         import ray
 
         report.extra["ray_init_seconds"] = round(time.perf_counter() - t0, 2)
-        gpus = cfg.gpus_per_worker if cfg.gpus_per_worker is not None else \
-            (1.0 if cfg.run.device.startswith("cuda") else 0.0)
+        gpus = cfg.gpus_per_worker if cfg.gpus_per_worker is not None else _default_gpus(ray, cfg.run.device)
         workers = cfg.workers or default_workers(cfg.cpus_per_worker, gpus)
         report.extra.update(workers=workers, cpus_per_worker=cfg.cpus_per_worker, gpus_per_worker=gpus,
                             ray_address=cfg.address or "local")

@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import copy
 
-from pipeline.batch import BatchConfig, parse_sequence, read_sequence_list, run_batch
-from pipeline.cli.run import _set_threads, _setup_logging, add_run_options, config_from_args
+from pipeline.batch import BatchConfig, run_batch
+from pipeline.batch.jobs import BATCH_OPTIONS, PER_SEQUENCE_OPTIONS
+from pipeline.cli.run import _set_threads, _setup_logging, add_run_options
+from pipeline.run.config import RUN_OPTIONS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -34,16 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=batch_command)
 
 
-def batch_config_from_args(args: argparse.Namespace):
+def batch_config_from_args(args: argparse.Namespace) -> BatchConfig:
     """The :class:`pipeline.batch.BatchConfig` of parsed ``lapose batch`` arguments (ValueError on bad ones)."""
-    sequences = [parse_sequence(s) for s in args.sequences]
-    if args.sequence_list:
-        sequences += read_sequence_list(args.sequence_list)
-    run_args = copy.copy(args)
-    run_args.input = "<per sequence>"
-    run = config_from_args(run_args)
-    return BatchConfig(tuple(sequences), args.out, run, engine=args.engine, workers=args.workers,
-                       address=args.address, cpus_per_worker=args.cpus_per_worker, gpus_per_worker=args.gpus_per_worker)
+    names = [n for n in (*BATCH_OPTIONS, *RUN_OPTIONS) if n not in PER_SEQUENCE_OPTIONS]
+    return BatchConfig.from_options(args.sequences, args.out, **{n: getattr(args, n) for n in names})
 
 
 def batch_command(args: argparse.Namespace) -> int:

@@ -9,32 +9,16 @@ import json
 import os
 
 from lapose.categories import CATEGORIES, category
-from lapose.formats.nocs_dataset import read_camera
-from lapose.geometry.camera import CAMERA25, REAL275, Intrinsics
-from pipeline.cli.main import CommandError
+from lapose.formats import nocs_dataset
 from pipeline.synth.prepare import prepare_dataset
 
 
 def parse_intrinsics(text: str):
-    """``real275`` | ``camera25`` | ``fx,fy,cx,cy,width,height`` | path to a camera.json → Intrinsics."""
-    key = text.strip().lower()
-    if key == "real275":
-        return REAL275
-    if key == "camera25":
-        return CAMERA25
-    if os.path.isfile(text):
-        return read_camera(text)
-    parts = text.split(",")
-    if len(parts) == 6:
-        try:
-            fx, fy, cx, cy = (float(p) for p in parts[:4])
-            width, height = int(parts[4]), int(parts[5])
-        except ValueError:
-            pass
-        else:
-            return Intrinsics(fx, fy, cx, cy, width, height)
-    raise ValueError(f"--intrinsics {text!r}: expected real275, camera25, 'fx,fy,cx,cy,width,height' "
-                     f"or a camera.json file")
+    """--intrinsics → Intrinsics (:func:`lapose.formats.nocs_dataset.parse_intrinsics`; the error names the option)."""
+    try:
+        return nocs_dataset.parse_intrinsics(text)
+    except ValueError as exc:
+        raise ValueError(f"--{exc}") from None  # "--intrinsics 'x': expected ..."
 
 
 def _add_render_options(parser: argparse.ArgumentParser, default_quality: str) -> None:
@@ -148,20 +132,6 @@ def _list_images(folder: str | None) -> tuple[str, ...]:
     return images
 
 
-def _user_errors(function):
-    """Show the generator's user-facing errors as ``lapose: error: ...`` (exit 2), not as tracebacks."""
-    def wrapper(args) -> int:
-        from pipeline.synth.generate import GeneratorError
-
-        try:
-            return function(args)
-        except GeneratorError as exc:
-            raise CommandError(str(exc)) from exc
-    wrapper.__doc__ = function.__doc__
-    return wrapper
-
-
-@_user_errors
 def run_generate(args) -> int:
     from pipeline.synth.generate import GenerateConfig, generate
     from pipeline.synth.scene import SceneConfig
@@ -184,17 +154,13 @@ def run_generate(args) -> int:
     return 0
 
 
-@_user_errors
 def run_sequence(args) -> int:
     from pipeline.synth.scene import SceneConfig
-    from pipeline.synth.sequence import SequenceConfig, render_sequence
-
-    # Views from a little higher and closer than single images: the whole path must frame every object.
+    from pipeline.synth.sequence import SEQUENCE_VIEW, SequenceConfig, render_sequence
 
     cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=args.objects,
-                        max_objects=args.objects, max_distractors=0, elevation_deg=(28.0, 55.0),
-                        distance_factor=(1.0, 1.08), appearance=args.appearance)
+                        max_objects=args.objects, max_distractors=0, appearance=args.appearance, **SEQUENCE_VIEW)
     config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,
                             objects=args.objects, split=args.split, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,

@@ -8,6 +8,7 @@ import sys
 import traceback
 
 from lapose import __version__
+from lapose.errors import UserError
 
 #: Sub-command modules, in the order they appear in ``lapose --help``.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -24,8 +25,9 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
-class CommandError(Exception):
-    """A user-facing error: printed as ``lapose: error: <message>`` with exit code 2."""
+#: A user-facing error: printed as ``lapose: error: <message>`` with exit code 2 (the library's own
+#: :class:`lapose.errors.UserError`, under the name the commands use).
+CommandError = UserError
 
 
 #: Exit codes: 2 for every failure the user can cause (bad input, missing file, full disk),

@@ -2,23 +2,24 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import logging
 import os
 import sys
 
 from pathlib import Path
 
-from pipeline.cli.addon import write_preview_scene
+from lapose.device import DEFAULT_DEVICE
+from pipeline.extension import write_run_blend
 from pipeline.detector.evaluate import DEFAULT_MIN_SCORE, DetectorEvalConfig, format_report, run_detector_eval
-from pipeline.detector.train import TrainConfig, train_detector
+from pipeline.detector.train import DetectorTrainConfig, train_detector
 from pipeline.run.add_object import AddObjectConfig, add_object
 from pipeline.run import runner
-from pipeline.run.runner import RunConfig, run_pipeline
-from pipeline.run.scale import parse_object_sizes, parse_track_sizes
+from pipeline.run.config import RUN_OPTIONS, RunConfig
+from pipeline.run.runner import run_pipeline
 
 SAMPLE_SEQUENCE = Path(__file__).resolve().parents[2] / "examples" / "sample_sequence"
 SAMPLE_OUT = "out/sample_run"
+DEVICE_HELP = "torch device: auto (a visible CUDA GPU, else the CPU; default), cpu or cuda[:N]"
 SAMPLE_HELP = (f"With no INPUT it runs on the bundled sample sequence and writes to {SAMPLE_OUT}/ "
                "(poses, overlay video, AR-preview .blend).")
 
@@ -48,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--val-fraction", type=float, default=0.15, help="images held out to measure quality")
     t.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--device", default="cpu")
+    t.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
     t.add_argument("--workers", type=int, default=0, help="data loader worker processes")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--init", help="continue from this detector checkpoint")
@@ -72,7 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="score only the held-out split train-detector made with this fraction and --seed")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--limit", type=int, default=None, help="only the first N images")
-    e.add_argument("--device", default="cpu")
+    e.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
     e.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     e.set_defaults(func=eval_detector_command)
 
@@ -92,7 +93,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     a.add_argument("--scale-ckpt", help="separate scale-net checkpoint")
     a.add_argument("--no-overlays", action="store_true", help="skip overlay images")
     a.add_argument("--overwrite", action="store_true", help="replace an earlier add-object run in --out")
-    a.add_argument("--device", default="cpu")
+    a.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
     a.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     a.set_defaults(func=add_object_command)
 
@@ -140,7 +141,7 @@ def add_run_options(p: argparse.ArgumentParser, batch: bool = False) -> None:
         st.add_argument("--resume", action="store_true",
                         help="finish an interrupted run (redoes unfinished and failed frames)")
     st.add_argument("--overwrite", action="store_true", help="delete this run's previous outputs in --out and start afresh")
-    st.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0 (default cpu)")
+    st.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
     st.add_argument("--batch-size", type=int, default=16, help="objects per model forward pass")
     st.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's choice; 1 is faster on a busy shared machine)")
@@ -168,19 +169,9 @@ def _setup_logging() -> None:
         logger.setLevel(logging.INFO)
 
 
-def config_from_args(args: argparse.Namespace):
-    """Build a RunConfig from parsed arguments (``run_pipeline`` validates it before any work)."""
-    min_score = args.min_score if args.min_score is not None else (
-        0.0 if args.detections or args.gt_masks else DEFAULT_MIN_SCORE)
-    return RunConfig(
-        input=args.input, out=args.out, checkpoint=args.ckpt, scale_checkpoint=args.scale_ckpt,
-        detector=args.detector, detections=args.detections, gt_masks=args.gt_masks, camera=args.camera, fov=args.fov,
-        object_sizes=parse_object_sizes(args.object_size), track_sizes=parse_track_sizes(args.track_size),
-        smooth_sigma=args.smooth, min_score=min_score, device=args.device, batch_size=args.batch_size,
-        chunk_frames=args.chunk_frames, overlays=not args.no_overlays, video=not args.no_video,
-        heatmap=args.heatmap, fps=args.fps, bop_scene_id=args.bop_scene_id, resume=args.resume,
-        overwrite=args.overwrite, progress=args.progress, fuse=args.fuse,
-        blend=bool(getattr(args, "blend", False)))
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The RunConfig of parsed ``lapose run`` / ``lapose batch`` arguments (``run_pipeline`` validates it)."""
+    return RunConfig.from_options(args.input, args.out, **{name: getattr(args, name) for name in RUN_OPTIONS})
 
 
 def _set_threads(threads: int | None) -> None:
@@ -216,7 +207,7 @@ def run_command(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     summary = run_pipeline(cfg)
     if args.blend and summary.done:
-        blend = write_blend(cfg.out)
+        blend = write_run_blend(cfg.out)
         if blend:
             summary_line = f"  AR-preview scene: {blend}"
             print(summary.text() + "\n" + summary_line)
@@ -225,25 +216,13 @@ def run_command(args: argparse.Namespace) -> int:
     return 1 if summary.failed else 0
 
 
-def write_blend(out: str) -> str | None:
-    """Save OUT/scene.blend with the add-on's AR-preview scene; a missing bpy is reported, not fatal."""
-    log = logging.getLogger("lapose.run")
-    if importlib.util.find_spec("bpy") is None:  # a probe that does not start Blender (user folders untouched)
-        log.warning("bpy is not installed: skipping OUT/scene.blend (pip install bpy, or `lapose addon scene`)")
-        return None
-
-    target = os.path.join(out, "scene.blend")
-    write_preview_scene(os.path.join(out, "poses.jsonl"), target)
-    return target
-
-
 def train_detector_command(args: argparse.Namespace) -> int:
     _setup_logging()
     _set_threads(args.threads)
-    cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                      image_size=args.image_size, val_fraction=args.val_fraction, max_minutes=args.max_minutes,
-                      seed=args.seed, device=args.device, workers=args.workers, init=args.init,
-                      augment=args.augment)
+    cfg = DetectorTrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size,
+                              lr=args.lr, image_size=args.image_size, val_fraction=args.val_fraction,
+                              max_minutes=args.max_minutes, seed=args.seed, device=args.device, workers=args.workers,
+                              init=args.init, augment=args.augment)
     report = train_detector(cfg)
     print(report.text())
     return 0

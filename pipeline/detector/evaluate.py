@@ -25,6 +25,7 @@ from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
 from lapose.categories import CATEGORIES
+from lapose.device import DEFAULT_DEVICE
 from lapose.formats.atomic import atomic_write_bytes
 
 from .data import find_prefixes, load_targets, split_prefixes
@@ -52,7 +53,7 @@ class DetectorEvalConfig:
     val_fraction: float | None = None
     seed: int = 0
     limit: int | None = None
-    device: str = "cpu"
+    device: str = DEFAULT_DEVICE
 
 
 def _bbox_xywh(mask: np.ndarray) -> list[float]:

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from lapose import __version__
+from lapose.device import DEFAULT_DEVICE, resolve_device
 from lapose.formats.atomic import atomic_write_bytes
 from lapose.formats.detections import InstanceDetection
 from lapose.geometry import mask_to_bbox
@@ -34,7 +35,7 @@ def save_detector_checkpoint(path: str | os.PathLike, model, config: DetectorCon
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_detector_checkpoint(path: str | os.PathLike, device: str = "cpu"):
+def load_detector_checkpoint(path: str | os.PathLike, device: str = DEFAULT_DEVICE):
     """(model in eval mode, config, checkpoint dict); ``ValueError`` for a file that is not a detector checkpoint."""
     import torch
 
@@ -52,7 +53,7 @@ def load_detector_checkpoint(path: str | os.PathLike, device: str = "cpu"):
         model.load_state_dict(state)
     except RuntimeError as exc:
         raise ValueError(f"{path}: weights do not match the detector config ({str(exc)[:200]})") from exc
-    return model.to(device).eval(), config, obj
+    return model.to(resolve_device(device)).eval(), config, obj
 
 
 @dataclass
@@ -73,9 +74,10 @@ class Detector:
     cross_class_nms_iou: float = 0.5
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, device: str = "cpu", **kwargs) -> "Detector":
+    def from_checkpoint(cls, path: str | os.PathLike, device: str = DEFAULT_DEVICE, **kwargs) -> "Detector":
         if not os.path.isfile(path):
             raise FileNotFoundError(f"detector checkpoint {os.fspath(path)!r} does not exist")
+        device = str(resolve_device(device))
         model, config, _ = load_detector_checkpoint(path, device)
         return cls(model, config, device, **kwargs)
 

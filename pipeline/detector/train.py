@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lapose.device import DEFAULT_DEVICE, resolve_device
 from lapose.formats.atomic import atomic_write_bytes, atomic_write_json
 
 from .augment import DetectorAugConfig
@@ -29,7 +30,9 @@ LOG = logging.getLogger("lapose.detector")
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class DetectorTrainConfig:
+    """What ``lapose train-detector`` is asked to do (``data``: NOCS-layout root; ``out``: output folder)."""
+
     data: str
     out: str
     epochs: int = 10
@@ -39,7 +42,7 @@ class TrainConfig:
     val_fraction: float = 0.15
     max_minutes: float | None = None
     seed: int = 0
-    device: str = "cpu"
+    device: str = DEFAULT_DEVICE
     workers: int = 0
     model: DetectorConfig = field(default_factory=DetectorConfig)
     init: str | None = None  # start from this detector checkpoint (its architecture wins over ``model``)
@@ -72,7 +75,7 @@ def _seed_worker(_worker_id: int) -> None:
     info.dataset.rng = np.random.default_rng(torch.initial_seed() % 2 ** 32)
 
 
-def train_detector(cfg: TrainConfig) -> TrainReport:
+def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
     """Train, evaluate on the held-out images, write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``."""
     import torch
     from torch.utils.data import DataLoader
@@ -81,6 +84,7 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
         raise ValueError("--epochs and --batch-size must be >= 1 and --val-fraction in [0, 1)")
     if cfg.augment not in ("domain", "none"):
         raise ValueError(f"--augment must be 'domain' or 'none', got {cfg.augment!r}")
+    device = str(resolve_device(cfg.device))
     prefixes = find_prefixes(cfg.data)
     train, val = split_prefixes(prefixes, cfg.val_fraction, cfg.seed)
     out = Path(cfg.out)
@@ -89,11 +93,11 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size,
                                   "max_size": max(cfg.model.max_size, 2 * cfg.image_size)})
     if cfg.init is not None:
-        model, init_cfg, _ = load_detector_checkpoint(cfg.init, cfg.device)
+        model, init_cfg, _ = load_detector_checkpoint(cfg.init, device)
         model_cfg = DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size})
         model.transform.min_size = (cfg.image_size,)
     else:
-        model = build_maskrcnn(model_cfg).to(cfg.device)
+        model = build_maskrcnn(model_cfg).to(device)
 
     augment = DetectorAugConfig() if cfg.augment == "domain" else None
     loader = DataLoader(DetectionDataset(train, train=True, seed=cfg.seed, augment=augment),
@@ -121,8 +125,8 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     for epoch in range(cfg.epochs):
         model.train()
         for images, targets in loader:
-            images = [im.to(cfg.device) for im in images]
-            targets = [{k: v.to(cfg.device) for k, v in t.items()} for t in targets]
+            images = [im.to(device) for im in images]
+            targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
             for group in opt.param_groups:
                 group["lr"] = lr_at(step)
             losses = model(images, targets)
@@ -148,7 +152,7 @@ def train_detector(cfg: TrainConfig) -> TrainReport:
     seconds = time.perf_counter() - start
     model.eval()
     ckpt = out / "detector.pt"
-    detector = Detector(model, model_cfg, cfg.device)
+    detector = Detector(model, model_cfg, device)
     metrics = evaluate_detector(detector, val) if val else {}
     extra = {"train_images": len(train), "val_images": len(val), "steps": step, "seconds": seconds,
              "data": str(Path(cfg.data).resolve()), "seed": cfg.seed, "init": cfg.init, "lr": cfg.lr,

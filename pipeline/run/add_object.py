@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from lapose.categories import CATEGORIES
+from lapose.device import DEFAULT_DEVICE
 from lapose.formats.atomic import atomic_write_bytes
 from lapose.formats.poses import read_poses
 
@@ -45,7 +46,7 @@ class AddObjectConfig:
     input: str | None = None
     checkpoint: str | None = None
     scale_checkpoint: str | None = None
-    device: str = "cpu"
+    device: str = DEFAULT_DEVICE
     overwrite: bool = False
     overlays: bool = True
     follow: BoxTrackConfig = field(default_factory=BoxTrackConfig)

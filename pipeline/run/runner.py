@@ -38,6 +38,7 @@ from lapose.formats.poses import FramePoses, ModelInfo, PoseFormatError, PoseIns
 
 from . import exports, fusion, overlays
 from .camera import CameraModel, check_size, resolve_camera
+from .config import RunConfig
 from lapose.formats.world import WORLD_FILE, write_world
 from lapose.fusion import FusionConfig
 from pipeline.detector import Detector
@@ -82,48 +83,6 @@ class InstanceDetector(Protocol):
     """What the runner needs of ``pipeline.detector.Detector``."""
 
     def detect(self, images: Sequence[np.ndarray]) -> list[list[InstanceDetection]]: ...
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """Everything ``lapose run`` was asked to do (paths as given by the user).
-
-    ``object_sizes`` / ``track_sizes``: known sizes (see :mod:`.scale`); ``fuse``: sequence
-    fusion (camera path by SfM, one world pose per static object; :mod:`.fusion`); ``smooth_sigma``:
-    Gaussian smoothing width in frames (0 = off); ``chunk_frames``: frames per batched model
-    call and per manifest update; ``min_score``: a track is kept only if one of its detections reaches
-    it (detections down to ``tracker.low_score`` may continue such a track; lower ones are dropped).
-    """
-
-    input: str
-    out: str
-    checkpoint: str | None = None
-    scale_checkpoint: str | None = None
-    detector: str | None = None
-    detections: str | None = None
-    gt_masks: bool = False
-    camera: str | None = None
-    fov: float | None = None
-    object_sizes: dict[str, KnownSize] = field(default_factory=dict)
-    track_sizes: dict[int, KnownSize] = field(default_factory=dict)
-    smooth_sigma: float = 0.0
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    min_score: float = 0.0
-    device: str = "cpu"
-    batch_size: int = 16
-    chunk_frames: int = 8
-    overlays: bool = True
-    video: bool = True
-    heatmap: bool = False
-    fps: float | None = None
-    bop_scene_id: int = 0
-    resume: bool = False
-    overwrite: bool = False
-    progress: str = "auto"  # auto | bar | log | none
-    fuse: str = "auto"  # auto | on | off (see pipeline/run/fusion.py)
-    fusion: FusionConfig = field(default_factory=FusionConfig)
-    sfm: SfmConfig = field(default_factory=SfmConfig)
-    blend: bool = False  # the caller saves OUT/scene.blend afterwards (listed as one of the run's outputs)
 
 
 @dataclass

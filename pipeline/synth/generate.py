@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from lapose import __version__
 from lapose.categories import CATEGORIES, category
+from lapose.errors import UserError
 from lapose.formats import nocs_dataset as nd
 
 from .appearance import appearance_sources, check_appearance
@@ -52,7 +53,7 @@ STAGING_DIR = ".staging"
 log = logging.getLogger("lapose.synth")
 
 
-class GeneratorError(RuntimeError):
+class GeneratorError(UserError, RuntimeError):
     """A run cannot start or go on for a reason the user can fix (printed without a traceback)."""
 
 

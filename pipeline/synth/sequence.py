@@ -36,6 +36,9 @@ from .scene import SceneConfig, SceneSpec, boxes_in_view, camera_pose, frame_dis
 RECORD_NAME = "sequence"
 #: Frame formats of ``--frame-format`` and their file extensions.
 FRAME_FORMATS = {"png": ".png", "jpg": ".jpg"}
+#: Sequence views come from a little higher and closer than single images, so that the whole camera
+#: path frames every object (SceneConfig fields of ``lapose data sequence`` and the API).
+SEQUENCE_VIEW = {"elevation_deg": (28.0, 55.0), "distance_factor": (1.0, 1.08)}
 
 
 @dataclass(frozen=True)

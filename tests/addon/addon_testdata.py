@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from pipeline.cli.addon import EXTENSION_DIR
+from pipeline.extension import EXTENSION_DIR
 from lapose.formats import poses as P
 from lapose.formats.png import encode_png
 from lapose.geometry import Intrinsics, depth_to_points, nocs_to_camera, rot_x, rot_y, rot_z

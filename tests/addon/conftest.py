@@ -7,7 +7,7 @@ bpy = pytest.importorskip("bpy")
 import addon_utils  # noqa: E402  (on sys.path once bpy is imported)
 
 from addon_testdata import ADDON_MODULE, enable_from  # noqa: E402
-from pipeline.cli.addon import build_extension  # noqa: E402
+from pipeline.extension import build_extension  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("bpy")
 
-from pipeline.cli.addon import repo_root  # noqa: E402
+from pipeline.extension import repo_root  # noqa: E402
 
 PYTHONS = [p for p in os.environ.get("LAPOSE_EXTRA_BPY_PYTHONS", "").split(os.pathsep) if p]
 

@@ -53,7 +53,7 @@ def sequence(tmp_path_factory):
     import subprocess
     import sys
 
-    from pipeline.cli.addon import repo_root
+    from pipeline.extension import repo_root
 
     folder = tmp_path_factory.mktemp("generated")
     script = folder / "generate_sequence.py"

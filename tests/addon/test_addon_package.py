@@ -11,7 +11,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 import lapose  # noqa: E402
-from pipeline.cli.addon import VENDOR_DIR, check_imports, repo_root  # noqa: E402
+from pipeline.extension import VENDOR_DIR, check_imports, repo_root  # noqa: E402
 from pipeline.cli import addon as addon_cli  # noqa: E402
 from pipeline.cli.main import CommandError  # noqa: E402
 

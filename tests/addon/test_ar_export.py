@@ -12,7 +12,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from addon_testdata import write_sequence  # noqa: E402
-from pipeline.cli.export import export_for_ar  # noqa: E402
+from pipeline.extension import export_for_ar  # noqa: E402
 from pipeline.cli.main import main  # noqa: E402
 from lapose.formats import poses as P  # noqa: E402
 from lapose.geometry import box_corners, posed_box_corners, project  # noqa: E402

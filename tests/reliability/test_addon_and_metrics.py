@@ -52,7 +52,7 @@ def test_bad_metrics_input_is_a_clear_error(case_id, setup, needles, tmp_path, h
 @pytest.fixture()
 def ext():
     pytest.importorskip("bpy")
-    from pipeline.cli.addon import addon_session
+    from pipeline.extension import addon_session
 
     with addon_session() as module:
         yield module
@@ -132,7 +132,7 @@ def test_result_addon_non_sequential_frame_files_are_reported(ext, tmp_path):
 def test_result_scene_save_writes_nothing_in_home(tmp_path, monkeypatch):
     """`lapose run --blend` / `lapose addon scene`: Blender's user folders are a temp dir, also with bpy loaded."""
     pytest.importorskip("bpy")
-    from pipeline.cli.addon import BLENDER_USER_VARIABLES, write_preview_scene
+    from pipeline.extension import BLENDER_USER_VARIABLES, write_preview_scene
 
     home = tmp_path / "home"
     home.mkdir()

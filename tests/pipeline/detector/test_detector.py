@@ -9,7 +9,7 @@ from pipeline.detector import Detector, DetectorConfig, build_maskrcnn
 from pipeline.detector.data import DetectionDataset, find_prefixes, load_targets
 from pipeline.detector.inference import load_detector_checkpoint, save_detector_checkpoint
 from pipeline.detector.evaluate import evaluate_detector
-from pipeline.detector.train import TrainConfig, train_detector
+from pipeline.detector.train import DetectorTrainConfig as TrainConfig, train_detector
 from lapose.formats.detections import InstanceDetection
 
 SMALL = DetectorConfig(backbone="mobilenet_v3_small", fpn_channels=16, returned_stages=2, min_size=64, max_size=128,

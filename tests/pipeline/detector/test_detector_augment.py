@@ -57,7 +57,7 @@ def test_full_augmentation_is_deterministic_per_seed_and_keeps_shapes():
 
 
 def test_training_rejects_an_unknown_augmentation(tmp_path):
-    from pipeline.detector.train import TrainConfig, train_detector
+    from pipeline.detector.train import DetectorTrainConfig as TrainConfig, train_detector
 
     with pytest.raises(ValueError, match="--augment must be"):
         train_detector(TrainConfig(data=str(tmp_path), out=str(tmp_path / "o"), augment="heavy"))
