@@ -166,17 +166,39 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
                                                                                                    "{}")))
 
 
-def load_into(model: LaPoseNet, path: str | os.PathLike) -> None:
+def checkpoint_config(path: str | os.PathLike) -> ModelConfig:
+    """The :class:`ModelConfig` stored in pose checkpoint ``path`` (no model is built)."""
+    path = os.fspath(path)
+    obj = _read(path)
+    if obj["format"] != POSE_FORMAT:
+        raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
+    return ModelConfig.from_dict(json.loads(obj["config_json"]))
+
+
+def load_into(model: LaPoseNet, path: str | os.PathLike, partial: bool = False) -> list[str]:
     """Load the weights of checkpoint ``path`` into an existing ``model`` (e.g. to resume training).
 
     Raises ``ValueError`` when the checkpoint was saved for another architecture, naming both
-    presets and the differing keys.
+    presets and the differing keys.  With ``partial`` every tensor whose name and shape match is
+    loaded and the others keep the model's own values; returns the names of those (empty list
+    when everything was loaded).  A partial load that matches under half of the model's tensors
+    is refused: that is another model, not a changed head.
     """
     path = os.fspath(path)
     obj = _read(path)
     if obj["format"] != POSE_FORMAT:
         raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
     mine = architecture_id(model)
+    if partial and obj.get("architecture") != mine:
+        own = model.state_dict()
+        theirs = obj["state_dict"]
+        matching = {k: v for k, v in theirs.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+        if len(matching) < len(own) / 2:
+            raise ValueError(f"checkpoint {path} (preset {obj.get('preset')!r}) shares only {len(matching)} of "
+                             f"{len(own)} tensors with this model (preset {model.config.preset!r}); a partial "
+                             "init needs the same backbone")
+        model.load_state_dict(matching, strict=False)
+        return sorted(set(own) - set(matching))
     if obj.get("architecture") != mine:
         theirs = _flatten(json.loads(obj["config_json"]))
         own = _flatten(model.config.to_dict())
@@ -187,6 +209,7 @@ def load_into(model: LaPoseNet, path: str | os.PathLike) -> None:
                          f"id {obj.get('architecture')}) than this model (preset {model.config.preset!r}, id {mine}); "
                          f"config differs in {'; '.join(fields[:8]) or 'nothing'}; {detail}")
     model.load_state_dict(obj["state_dict"])
+    return []
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

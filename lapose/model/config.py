@@ -113,8 +113,9 @@ class ModelConfig:
     #: Scale-agnostic pose representation (SAP): t/d and size/d; False is row B (metric).
     scale_agnostic: bool = True
     #: Size head input: "both" = concatenated global features of the streams present (paper),
-    #: "conv" = ConvNeXt features only (official code).
-    size_head_features: Literal["both", "conv"] = "both"
+    #: "conv" = ConvNeXt features only (official code), "geometry" = a small conv net on the
+    #: PnP input maps (μ, C2D, log σ²; ours, :class:`~lapose.model.heads.GeometrySizeHead`).
+    size_head_features: Literal["both", "conv", "geometry"] = "both"
     num_categories: int = 6
 
     def __post_init__(self) -> None:
@@ -152,8 +153,12 @@ class ModelConfig:
             raise ValueError(f"variance must be 'laplace', 'gaussian' or 'none', got {self.variance!r}")
         if self.variance_to_pnp and not self.has_variance:
             raise ValueError("variance_to_pnp=True needs a variance model ('laplace' or 'gaussian'), got 'none'")
-        if self.size_head_features not in ("both", "conv"):
-            raise ValueError(f"size_head_features must be 'both' or 'conv', got {self.size_head_features!r}")
+        if self.size_head_features not in ("both", "conv", "geometry"):
+            raise ValueError(f"size_head_features must be 'both', 'conv' or 'geometry', got "
+                             f"{self.size_head_features!r}")
+        if self.size_head_features == "geometry" and not self.scale_agnostic:
+            raise ValueError("size_head_features='geometry' needs scale_agnostic=True (the metric PnP input is "
+                             "scaled by the predicted size)")
         if self.size_head_features == "conv" and not self.uses_conv:
             raise ValueError("size_head_features='conv' needs the conv stream (streams='both' or 'conv')")
         if self.out_res % 8 or self.out_res < 8:

@@ -1,4 +1,4 @@
-"""NOCS decoders, the log-variance head, the conv-PnP and the size head (GDR-Net / CDPN style)."""
+"""NOCS decoders, the log-variance head, the conv-PnP and the size heads (GDR-Net / CDPN style)."""
 from __future__ import annotations
 
 import math
@@ -149,3 +149,32 @@ class SizeHead(nn.Module):
     def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
         pooled = torch.cat([f.amax(dim=(2, 3)) for f in feats], dim=1)
         return self.fc2(self.drop(torch.relu(self.bn1(self.fc1(pooled)))))
+
+
+class GeometrySizeHead(nn.Module):
+    """PnP input maps B×C×R×R (μ, C2D, masked log σ²) → Δsize (3,), added to the category mean.
+
+    Our variant for CPU-trained models (``size_head_features="geometry"``): a from-scratch
+    backbone's globally max-pooled features carry little shape information (the official size
+    head collapsed to the class mean, per-class correlation with the true size/d −0.15..0.16),
+    while the NOCS maps span the object's extents in units of its diagonal, i.e. size/d itself.
+    Three stride-2 convs keep where on the object each coordinate lies.
+    """
+
+    def __init__(self, cin: int, out_res: int, channels: int, groups: int, hidden: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = cin
+        for _ in range(3):
+            layers += [nn.Conv2d(c, channels, 3, stride=2, padding=1, bias=False), nn.GroupNorm(groups, channels),
+                       nn.ReLU()]
+            c = channels
+        self.features = nn.Sequential(*layers)
+        self.fc1 = nn.Linear(channels * (out_res // 8) ** 2, hidden)
+        self.fc2 = nn.Linear(hidden, 3)
+        # Start at the category prior (Δ = 0) so a fine-tuned model's first poses are unchanged.
+        nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
+
+    def forward(self, pnp_in: torch.Tensor) -> torch.Tensor:
+        return self.fc2(torch.relu(self.fc1(self.features(pnp_in).flatten(1))))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import os
 
 import torch
@@ -10,7 +11,7 @@ from torch import nn
 from lapose.categories import NUM_CATEGORIES, mean_size_table
 
 from .config import ModelConfig
-from .heads import ConvPnP, NocsHead, SizeHead, VarianceHead
+from .heads import ConvPnP, GeometrySizeHead, NocsHead, SizeHead, VarianceHead
 from .streams import ConvStream, DinoStream
 
 logger = logging.getLogger("lapose.model")
@@ -58,12 +59,18 @@ class LaPoseNet(nn.Module):
                                               h.log_var_max)
         self.pnp_net = ConvPnP(config.pnp_in_channels, r, h.pnp_channels, h.pnp_groups, tuple(h.pnp_fc),
                                delta_z_init=TYPICAL_DELTA_Z_PX / r)
-        size_in = 0
-        if self.backbone is not None:
-            size_in += self.backbone.out_channels
-        if self.extractor is not None and (config.size_head_features == "both" or self.backbone is None):
-            size_in += self.extractor.out_channels
-        self.size_head = SizeHead(size_in, h.size_hidden)
+        if config.size_head_features == "geometry":
+            # Half the PnP trunk's width: the head reads the same maps for 3 numbers, not 9.
+            width = max(h.pnp_channels // 2, 1)
+            self.size_head = GeometrySizeHead(config.pnp_in_channels, r, width, math.gcd(h.pnp_groups, width),
+                                              h.size_hidden)
+        else:
+            size_in = 0
+            if self.backbone is not None:
+                size_in += self.backbone.out_channels
+            if self.extractor is not None and (config.size_head_features == "both" or self.backbone is None):
+                size_in += self.extractor.out_channels
+            self.size_head = SizeHead(size_in, h.size_hidden)
         table = torch.as_tensor(mean_size_table(normalised=False), dtype=torch.float32)
         if table.shape[0] != config.num_categories:
             raise ValueError(f"config.num_categories={config.num_categories} but the category table has "
@@ -163,15 +170,13 @@ class LaPoseNet(nn.Module):
             for s, log_var in zip(streams, log_vars):
                 out[f"log_var_{s}"] = log_var
 
-        if c.size_head_features == "conv" and "conv" in feats:
-            size_feats = [feats["conv"]]
-        else:
-            size_feats = [feats[s] for s in streams]
-        delta_size = self.size_head(size_feats)
         mean = self.mean_sizes[cat_index]
         prior = mean / mean.norm(dim=1, keepdim=True) if c.scale_agnostic else mean
-        out["delta_size"] = delta_size
-        out["size"] = delta_size + prior
+        if c.size_head_features != "geometry":
+            size_feats = [feats["conv"]] if c.size_head_features == "conv" and "conv" in feats else \
+                [feats[s] for s in streams]
+            out["delta_size"] = self.size_head(size_feats)
+            out["size"] = out["delta_size"] + prior
 
         mus = [out[f"mu_{s}"] for s in streams]
         if not c.scale_agnostic:
@@ -181,7 +186,11 @@ class LaPoseNet(nn.Module):
         pnp_in = mus + [coord2d]
         if c.variance_to_pnp:
             pnp_in += [out[f"log_var_{s}"] * mask for s in streams]
-        out["rot6d"], out["delta_t"] = self.pnp_net(torch.cat(pnp_in, dim=1))
+        pnp_in = torch.cat(pnp_in, dim=1)
+        if c.size_head_features == "geometry":
+            out["delta_size"] = self.size_head(pnp_in)
+            out["size"] = out["delta_size"] + prior
+        out["rot6d"], out["delta_t"] = self.pnp_net(pnp_in)
         return out
 
 

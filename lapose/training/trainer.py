@@ -73,6 +73,14 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     init: str | None = None
+    #: With ``init``: load only the tensors whose name and shape match (an architecture change,
+    #: e.g. a new size head); the rest keep their fresh initialisation and are logged.
+    init_partial: bool = False
+    #: Override of the preset's (or the init checkpoint's) ``size_head_features``.
+    size_head: str | None = None
+    #: Every this many epochs, also write a loadable checkpoint ``OUT/snapshots/step_NNNNNNN.pt``
+    #: (learning curves); None writes none.
+    snapshot_every: int | None = None
     resume: bool = False
     dino_weights: str | None = None
     conv_weights: str | None = None
@@ -92,6 +100,14 @@ class TrainConfig:
     time_budget_s: float | None = None
     progress: bool = True
     optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def __post_init__(self) -> None:
+        if self.init_partial and not self.init:
+            raise ValueError("init_partial (--init-partial) needs init (--init): a checkpoint to load from")
+        if self.snapshot_every is not None and self.snapshot_every < 1:
+            raise ValueError(f"snapshot_every (--snapshot-every) must be >= 1 epoch, got {self.snapshot_every}")
+        if self.size_head is not None and self.size_head not in ("both", "conv", "geometry"):
+            raise ValueError(f"size_head (--size-head) must be 'both', 'conv' or 'geometry', got {self.size_head!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -271,6 +287,8 @@ class _Run:
         self.total_steps = self.steps_per_epoch * config.epochs
         if config.max_steps is not None:
             self.total_steps = min(self.total_steps, int(config.max_steps))
+        #: Writes a loadable model checkpoint to a path (set by the trainer; None: no snapshots).
+        self.save_snapshot: Callable[[Path], None] | None = None
         self.params = [p for p in net.parameters() if p.requires_grad]
         self.optimizer = build_optimizer(self.params, config.optim)
         self._loader = None
@@ -387,6 +405,8 @@ class _Run:
                 if bar is not None:
                     bar.close()
                 atomic_torch_save(self.state(epoch + 1, step), last)
+                if self.save_snapshot is not None and cfg.snapshot_every and (epoch + 1) % cfg.snapshot_every == 0:
+                    self.save_snapshot(self.out / "snapshots" / f"step_{step:07d}.pt")
                 self._fit_budget(step, time.perf_counter() - t0, start_step)
         finally:
             log.close()
@@ -430,17 +450,28 @@ class _Run:
 
 def build_training_model(config: TrainConfig):
     """The network of ``config.preset`` (and ablation row), with local stream weights and ``--init``."""
-    from lapose.model.checkpoint import load_into
+    from lapose.model.checkpoint import checkpoint_config, load_into
     from lapose.model.config import ablation_config, preset
     from lapose.model.network import build_model
 
     model_cfg = ablation_config(config.ablation, config.preset) if config.ablation else preset(config.preset)
+    if config.init and not config.ablation:
+        # Fine-tuning keeps the checkpoint's architecture (it may differ from today's preset
+        # defaults, e.g. its size head); the preset name must still match.
+        init_cfg = checkpoint_config(config.init)
+        if init_cfg.preset == config.preset:
+            model_cfg = init_cfg
+    if config.size_head is not None:
+        model_cfg = dataclasses.replace(model_cfg, size_head_features=config.size_head)
     torch.manual_seed(config.seed)
     # With --init every weight comes from the checkpoint, so "starts from random weights" would mislead.
     model = build_model(model_cfg, dino_weights=config.dino_weights, conv_weights=config.conv_weights,
                         announce=not config.init)
     if config.init:
-        load_into(model, config.init)
+        fresh = load_into(model, config.init, partial=config.init_partial)
+        if fresh:
+            logger.warning("--init-partial: %d tensors of %s start from their fresh initialisation: %s",
+                           len(fresh), config.init, ", ".join(sorted({k.split(".")[0] for k in fresh})))
         logger.info("fine-tuning from %s", config.init)
     return model
 
@@ -452,6 +483,13 @@ def train(config: TrainConfig) -> TrainResult:
     model = build_training_model(config)
     sample = SampleConfig.for_model(model.config, train=config.dzi, augment=config.augment)
     run = _Run(config, model, sample, pose_losses, LOSS_TERMS, "pose")
+
+    def snapshot(path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # save_checkpoint copies the weights to the CPU itself; the model stays on its device.
+        save_checkpoint(path, model, extra=_provenance(config, run))
+
+    run.save_snapshot = snapshot
 
     def final() -> str:
         path = str(Path(config.out) / "model.pt")

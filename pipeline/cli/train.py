@@ -76,7 +76,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "grad clip 5); writes OUT/model.pt.")
     p.add_argument("--preset", default="small", help="model preset: paper, small or tiny (default small)")
     p.add_argument("--ablation", default=None, help="paper ablation row A-G on top of the preset")
-    p.add_argument("--init", default=None, help="start from this pose checkpoint (fine-tuning; same architecture)")
+    p.add_argument("--init", default=None,
+                   help="start from this pose checkpoint (fine-tuning; its architecture is kept when its preset "
+                        "is --preset)")
+    p.add_argument("--init-partial", action="store_true",
+                   help="with --init: load the tensors whose name and shape match; new or changed modules (e.g. "
+                        "another --size-head) start fresh")
+    p.add_argument("--size-head", choices=("both", "conv", "geometry"), default=None,
+                   help="size head input: both/conv = pooled stream features (paper/official code), geometry = a "
+                        "conv net on the NOCS/PnP maps (default: the preset's or the --init checkpoint's)")
+    p.add_argument("--snapshot-every", type=int, default=None, metavar="EPOCHS",
+                   help="also write OUT/snapshots/step_NNNNNNN.pt every this many epochs (learning curves)")
     p.add_argument("--dino-weights", default=None, help="local DINOv2 weights file (the stream is then frozen)")
     p.add_argument("--conv-weights", default=None, help="local ConvNeXt weights file")
     _common(p)
@@ -106,7 +116,9 @@ def _config(args):
                        dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
                        augment=not args.no_augment, dzi=not args.no_dzi, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
                        precision=args.precision, progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
-                       time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min)
+                       time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min,
+                       init_partial=getattr(args, "init_partial", False), size_head=getattr(args, "size_head", None),
+                       snapshot_every=getattr(args, "snapshot_every", None))
 
 
 def _report(result) -> None:

@@ -62,3 +62,18 @@ def test_checkpoint_file_errors(tmp_path):
     torch.save(obj, tmp_path / "broken.pt")
     with pytest.raises(ValueError, match=r"missing keys \['pnp_net.fc_z.bias'\]"):
         load_checkpoint(tmp_path / "broken.pt")
+
+
+def test_partial_load_keeps_the_matching_tensors_and_reports_the_new_ones(tmp_path):
+    old = build_model("tiny", announce=False)
+    save_checkpoint(tmp_path / "old.pt", old)
+    new = build_model(PRESETS["tiny"].replace(size_head_features="geometry"), announce=False)
+    with pytest.raises(ValueError, match="another architecture.*size_head_features"):
+        load_into(new, tmp_path / "old.pt")
+    fresh = load_into(new, tmp_path / "old.pt", partial=True)
+    assert fresh and all(k.startswith("size_head.") for k in fresh)
+    own, theirs = new.state_dict(), old.state_dict()
+    assert all(torch.equal(own[k], theirs[k]) for k in own if k not in fresh)
+    assert load_into(build_model("tiny", announce=False), tmp_path / "old.pt", partial=True) == []
+    with pytest.raises(ValueError, match="shares only"):  # another backbone is not a changed head
+        load_into(build_model("small", announce=False), tmp_path / "old.pt", partial=True)

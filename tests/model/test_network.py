@@ -156,3 +156,29 @@ def test_variance_learned_but_not_fed_to_the_pnp(targets_for):
     assert "log_var_conv" in out and "log_var_dino" in out
     lapose_loss(out, targets_for(model, 4), cfg)["total"].backward()
     assert model.variance_head.conv4.weight.grad.abs().sum() > 0
+
+
+def test_geometry_size_head_reads_the_nocs_maps_and_starts_at_the_prior(targets_for):
+    """size_head_features="geometry": Δsize = 0 at initialisation (a fine-tune's first poses are the
+    loaded model's), the size depends on the μ maps, and the size loss trains the head."""
+    model = build_model(PRESETS["tiny"].replace(size_head_features="geometry"), announce=False)
+    inputs = model.example_inputs(4)
+    out = model.eval()(**inputs)
+    assert torch.equal(out["delta_size"], torch.zeros(4, 3))
+    torch.nn.init.normal_(model.size_head.fc2.weight, std=0.1)
+    with torch.no_grad():
+        base = model(**inputs)["size"]
+        model.xyz_head.out_layer.bias += 0.3  # shift μ_conv: only the maps change, not the image features
+        moved = model(**inputs)["size"]
+    assert (base - moved).abs().max() > 1e-4
+    model.train()
+    loss = lapose_loss(model(**inputs), targets_for(model, 4), model.config)
+    loss["size"].backward()
+    assert model.size_head.fc1.weight.grad.abs().sum() > 0
+
+
+def test_geometry_size_head_needs_the_scale_agnostic_pose():
+    with pytest.raises(ValueError, match="geometry.*scale_agnostic"):
+        PRESETS["tiny"].replace(size_head_features="geometry", scale_agnostic=False)
+    with pytest.raises(ValueError, match="size_head_features"):
+        PRESETS["tiny"].replace(size_head_features="pooled")

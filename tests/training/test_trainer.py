@@ -204,3 +204,40 @@ def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, comm
     err = capsys.readouterr().err
     assert "error:" in err and "--precision" in err and "fp16" in err
     assert not out.exists()
+
+
+def test_new_size_head_partial_init_snapshots_and_fine_tuning_keeps_the_architecture(tmp_path):
+    from lapose.model.checkpoint import write_random_checkpoint
+
+    ckpt = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
+    with pytest.raises(ValueError, match="another architecture"):
+        train(_config(tmp_path / "strict", init=ckpt, size_head="geometry"))
+    geom = train(_config(tmp_path / "geom", init=ckpt, init_partial=True, size_head="geometry", snapshot_every=1))
+    snapshots = sorted((tmp_path / "geom" / "snapshots").glob("step_*.pt"))
+    assert [p.name for p in snapshots] == ["step_0000002.pt", "step_0000004.pt"]
+    last = load_checkpoint(snapshots[-1]).model.state_dict()
+    final = load_checkpoint(geom.final)
+    assert final.config.size_head_features == "geometry"
+    assert all(torch.equal(v, last[k]) for k, v in final.model.state_dict().items())
+    # Fine-tuning the new model with the plain preset name keeps its size head (no --size-head needed).
+    again = train(_config(tmp_path / "again", init=geom.final, epochs=1))
+    assert load_checkpoint(again.final).config.size_head_features == "geometry"
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--init-partial"], "--init-partial.*needs.*--init"),
+    (["--snapshot-every", "0"], "--snapshot-every.*>= 1"),
+    (["--size-head", "pooled"], "--size-head"),
+])
+def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
+    import re
+
+    out = tmp_path / "out"
+    try:  # argparse choices exit; config checks return the CLI's error code
+        code = main(["train", "--preset", "tiny", "--data", str(FIXTURE), "--out", str(out), *argv])
+    except SystemExit as exc:
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and re.search(match, err), err
+    assert not out.exists()

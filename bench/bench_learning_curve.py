@@ -1,0 +1,117 @@
+"""Held-out accuracy against training samples seen: evaluate a run's snapshots (learning curves).
+
+    python bench/bench_learning_curve.py --run geometry=/work/runs/geom1 --init-samples 56080 \
+        --baseline models/lapose_default.pt --data /work/data/bench --frame-size 640x480 --limit 200 \
+        --out /work/runs/curve --plot models/learning_curve.png
+
+Each ``--run LABEL=DIR`` is a training run written with ``lapose train --snapshot-every N``: every
+``DIR/snapshots/step_NNNNNNN.pt`` (and ``DIR/model.pt``, the annealed end of the run) is evaluated
+with ground-truth masks on the first ``--limit`` test images, bf16 inference.  Samples seen =
+step × the run's batch size + ``--init-samples`` (what its ``--init`` checkpoint had already seen).
+``--baseline`` adds one point (e.g. the shipped model at ``--init-samples``).  Evaluations are
+cached in ``OUT`` (a rerun only evaluates new snapshots).  Prints and writes
+``OUT/learning_curve.json``; ``--plot`` draws NIoU25, 10°, 0.5d and 10°0.5d against samples seen.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lapose.evaluation.eval_model import EvalConfig, evaluate_model  # noqa: E402
+from lapose.evaluation.size_agreement import size_agreement  # noqa: E402
+from lapose.formats.nocs_results import read_results  # noqa: E402
+
+KEYS = ("NIoU25", "NIoU50", "10deg", "0.5d", "10deg0.5d", "10deg0.2d")
+
+
+def evaluate_point(ckpt: Path, out: Path, args) -> dict:
+    """norm mAP of one checkpoint and its mean size/d correlation (cached in ``out``)."""
+    summary_path = out / "eval_summary.json"
+    if not summary_path.exists():
+        evaluate_model(EvalConfig(ckpt=str(ckpt), data=args.data, out=str(out), scale_ckpt=args.scale_ckpt,
+                                  frame_size=args.frame_size, precision="bf16", limit=args.limit, baseline=False,
+                                  visualise=0, progress=False))
+    summary = json.loads(summary_path.read_text())
+    agreement = size_agreement(read_results(out / "results.pkl"))
+    corr = [c for v in agreement.values() for c in v["corr"] if c == c]
+    return {**{k: summary["norm_mAP"][k] for k in KEYS}, "size_corr_mean": sum(corr) / max(len(corr), 1),
+            "objects": summary["objects"], "checkpoint": str(ckpt)}
+
+
+def run_points(label: str, run: Path, args) -> list[dict]:
+    batch = json.loads((run / "train_config.json").read_text())["batch_size"]
+    points = []
+    for snap in sorted((run / "snapshots").glob("step_*.pt")):
+        step = int(snap.stem.split("_")[1])
+        points.append({"label": label, "step": step, "samples": args.init_samples + step * batch,
+                       **evaluate_point(snap, Path(args.out) / label / snap.stem, args)})
+    final = run / "model.pt"
+    if final.exists():
+        extra = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+        step = int(extra.get("steps", points[-1]["step"] if points else 0))
+        points.append({"label": label, "step": step, "samples": args.init_samples + step * batch, "final": True,
+                       **evaluate_point(final, Path(args.out) / label / "final", args)})
+    return points
+
+
+def plot(points: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    for ax, key in zip(axes, ("NIoU25", "10deg", "0.5d", "10deg0.5d")):
+        for label in dict.fromkeys(p["label"] for p in points):
+            pts = sorted((p for p in points if p["label"] == label), key=lambda p: p["samples"])
+            ax.plot([p["samples"] / 1000 for p in pts], [p[key] for p in pts], "o-", label=label, ms=4)
+        ax.set_title(f"{key} (normalised mAP, %)")
+        ax.set_xlabel("training samples seen (thousands)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", action="append", required=True, metavar="LABEL=DIR")
+    p.add_argument("--baseline", default=None, help="one extra checkpoint, plotted at --init-samples")
+    p.add_argument("--init-samples", type=int, default=0, help="samples the runs' --init checkpoint had seen")
+    p.add_argument("--data", required=True)
+    p.add_argument("--scale-ckpt", default=None)
+    p.add_argument("--frame-size", default="640x480")
+    p.add_argument("--limit", type=int, default=200)
+    p.add_argument("--out", required=True)
+    p.add_argument("--plot", default=None)
+    args = p.parse_args(argv)
+    w, h = (int(v) for v in args.frame_size.split("x"))
+    args.frame_size = (w, h)
+    points = []
+    if args.baseline:
+        points.append({"label": "baseline", "step": 0, "samples": args.init_samples,
+                       **evaluate_point(Path(args.baseline), Path(args.out) / "baseline", args)})
+    for spec in args.run:
+        label, _, folder = spec.partition("=")
+        if not folder:
+            p.error(f"--run {spec!r}: expected LABEL=DIR")
+        points += run_points(label, Path(folder), args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "learning_curve.json").write_text(json.dumps(points, indent=1))
+    for pt in points:
+        print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in pt.items()
+                          if k != "checkpoint"}))
+    if args.plot:
+        plot(points, Path(args.plot))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
