@@ -19,7 +19,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from . import ar_export
 from . import blender_io as bio
 from . import export as exporter
-from . import missed_object, preview, review
+from . import finetune, missed_object, preview, review
 
 PROXY_SHAPES = [("BOX", "Box", "A box of the predicted size in the category colour"),
                 ("MESH", "Category mesh", "A category proxy mesh stretched to the predicted size")]
@@ -53,6 +53,7 @@ class LAPOSE_PG_scene(bpy.types.PropertyGroup):
     known_dimension: EnumProperty(name="Dimension", items=[("X", "Width (x)", ""), ("Y", "Height (y)", ""),
                                                            ("Z", "Depth (z)", ""), ("DIAGONAL", "Diagonal", "")],
                                   default="Y")
+    finetune_status: StringProperty(name="Fine-tune", default="", options={"SKIP_SAVE"})
     copy_before: IntProperty(name="Before", default=2, min=0)
     copy_after: IntProperty(name="After", default=2, min=0)
 
@@ -66,9 +67,20 @@ class LAPOSE_AddonPreferences(bpy.types.AddonPreferences):
         description="The installed `lapose` command (e.g. /path/to/venv/bin/lapose); the add-on runs it for "
                     "model features such as adding a missed object")
 
+    base_checkpoint: StringProperty(
+        name="Base checkpoint", subtype="FILE_PATH", default="",
+        description="Pose checkpoint that fine-tuning starts from (e.g. models/lapose_default.pt of the LaPose "
+                    "Studio install); it is only read, never written")
+    replay_data: StringProperty(
+        name="Replay data", subtype="DIR_PATH", default="",
+        description="Optional NOCS-layout training root (train_list.txt) mixed into fine-tuning so the model "
+                    "keeps what it knew")
+
     def draw(self, context):
         self.layout.prop(self, "preview_samples")
         self.layout.prop(self, "lapose_command")
+        self.layout.prop(self, "base_checkpoint")
+        self.layout.prop(self, "replay_data")
 
 
 # --------------------------------------------------------------------------------------
@@ -185,6 +197,9 @@ class LAPOSE_OT_export_training(_NeedsImportedPoses, bpy.types.Operator):
     sequence: StringProperty(name="Sequence", default="",
                              description="Sub-folder name of the samples (empty: the poses file's folder name)")
     proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="MESH")
+    partial_frames: BoolProperty(name="Frames partly reviewed", default=False,
+                                 description="Also export frames with unreviewed instances, labelling only the "
+                                             "reviewed ones (for pose fine-tuning; not for detector training)")
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -196,7 +211,7 @@ class LAPOSE_OT_export_training(_NeedsImportedPoses, bpy.types.Operator):
             return {"CANCELLED"}
         try:
             written = exporter.export_training(context.scene, self.directory, self.only_reviewed, self.split,
-                                               self.proxy_shape, self.sequence)
+                                               self.proxy_shape, self.sequence, self.partial_frames)
         except (ValueError, FileNotFoundError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -464,6 +479,103 @@ class LAPOSE_OT_copy_pose(bpy.types.Operator):
 
 # --------------------------------------------------------------------------------------
 # UI
+class LAPOSE_OT_finetune(_NeedsImportedPoses, bpy.types.Operator):
+    """Fine-tune the pose model on the reviewed poses (runs `lapose train` and `lapose run`), then re-import
+    the new poses of every instance nobody verified or corrected"""
+
+    bl_idname = "lapose.finetune"
+    bl_label = "Fine-tune on my corrections"
+    bl_options = {"REGISTER"}
+
+    steps: IntProperty(name="Steps", default=300, min=1, description="Training steps (batches of 16 crops)")
+    replay_weight: FloatProperty(name="Replay share", default=1.0, min=0.01,
+                                 description="Weight of the replay data against the corrections (1: as often)")
+    threads: IntProperty(name="Threads", default=0, min=0, description="torch CPU threads (0: torch's default)")
+    preset: StringProperty(name="Preset", default="small", description="The base checkpoint's model preset")
+    proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="MESH")
+
+    _timer = None
+    _job = None
+
+    def _prefs(self, context):
+        prefs = context.preferences.addons.get(__package__)
+        return prefs.preferences if prefs else None
+
+    def _start(self, context) -> bool:
+        prefs = self._prefs(context)
+        try:
+            self._job = finetune.start_finetune(
+                context.scene, prefs.lapose_command if prefs else "lapose", prefs.base_checkpoint if prefs else "",
+                bpy.path.abspath(prefs.replay_data) if prefs and prefs.replay_data else "", self.replay_weight,
+                self.steps, self.threads, self.preset)
+        except (ValueError, RuntimeError, FileNotFoundError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return False
+        return True
+
+    def _status(self, context, stage: str, share: float) -> None:
+        context.scene.lapose.finetune_status = f"{stage} {100 * share:.0f} %"
+        context.window_manager.progress_update(int(100 * share))
+
+    def _finish(self, context):
+        job, self._job = self._job, None
+        context.window_manager.progress_end()
+        if job.stage != "done":
+            context.scene.lapose.finetune_status = f"failed: {job.error}"
+            self.report({"ERROR"}, f"LaPose: fine-tune {job.error}; the scene is unchanged")
+            return {"CANCELLED"}
+        try:
+            counts = finetune.finish_finetune(context.scene, job, self.proxy_shape)
+        except (ValueError, RuntimeError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        context.scene.lapose.finetune_status = f"done: {counts['updated']} re-posed, {counts['human_kept']} kept"
+        self.report({"INFO"}, f"LaPose: fine-tuned model {counts['model']}; re-imported {counts['updated']} "
+                              f"instance(s), kept {counts['human_kept']} verified/corrected, "
+                              f"{counts['unmatched_kept']} without a match")
+        return {"FINISHED"}
+
+    def execute(self, context):
+        # Scripts and background Blender: run to the end here (progress on the console).
+        if not self._start(context):
+            return {"CANCELLED"}
+        context.window_manager.progress_begin(0, 100)
+        last = [""]
+
+        def show(stage, share):
+            self._status(context, stage, share)
+            line = f"LaPose fine-tune: {stage} {100 * share:.0f} %"
+            if line != last[0]:
+                print(line, flush=True)
+                last[0] = line
+        self._job.wait(show)
+        return self._finish(context)
+
+    def invoke(self, context, event):
+        if not self._start(context):
+            return {"CANCELLED"}
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(0.5, window=context.window)
+        wm.modal_handler_add(self)
+        self.report({"INFO"}, "LaPose: fine-tuning in the background (Esc cancels)")
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._job.cancel()
+        elif event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        stage, share = self._job.poll()
+        self._status(context, stage, share)
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+        if stage not in ("done", "failed"):
+            return {"RUNNING_MODAL"}
+        context.window_manager.event_timer_remove(self._timer)
+        return self._finish(context)
+
+
 # --------------------------------------------------------------------------------------
 class LAPOSE_UL_review(bpy.types.UIList):
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
@@ -521,6 +633,10 @@ class LAPOSE_PT_review(bpy.types.Panel):
         layout.operator(LAPOSE_OT_export_poses.bl_idname, icon="EXPORT")
         layout.operator(LAPOSE_OT_export_training.bl_idname, icon="OUTLINER_COLLECTION")
         layout.operator(LAPOSE_OT_export_ar.bl_idname, icon="EXPORT")
+        layout.separator()
+        layout.operator(LAPOSE_OT_finetune.bl_idname, icon="FILE_REFRESH")
+        if s.finetune_status:
+            layout.label(text=s.finetune_status)
 
 
 def menu_import(self, context):
@@ -537,7 +653,7 @@ CLASSES = (
     IMPORT_SCENE_OT_lapose_poses, LAPOSE_OT_export_poses, LAPOSE_OT_export_ar, LAPOSE_OT_export_training,
     LAPOSE_OT_render_preview, LAPOSE_OT_next_uncertain, LAPOSE_OT_set_flag, LAPOSE_OT_nudge,
     LAPOSE_OT_key_pose, LAPOSE_OT_set_track_size, LAPOSE_OT_copy_pose, LAPOSE_OT_place_box,
-    LAPOSE_OT_add_missed_object, LAPOSE_UL_review, LAPOSE_PT_review,
+    LAPOSE_OT_add_missed_object, LAPOSE_OT_finetune, LAPOSE_UL_review, LAPOSE_PT_review,
 )
 
 #: (operator, key, modifiers, properties): Alt+arrows nudge, Ctrl+Alt+arrows rotate, Shift = coarse.

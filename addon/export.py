@@ -279,12 +279,44 @@ def _sequence_name(src: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name) or "sequence"
 
 
+def reviewed_proxies_missing(scene) -> dict[int, list[int]]:
+    """{track id: frames} of review items marked verified or corrected whose proxy is no longer in the scene."""
+    present = set(bio.proxies(scene))
+    missing: dict[int, list[int]] = {}
+    for item in scene.lapose.items:
+        if (item.verified or item.corrected) and item.track_id not in present:
+            missing.setdefault(int(item.track_id), []).append(int(item.frame))
+    return missing
+
+
+def check_reviewed(scene) -> int:
+    """Number of reviewed (verified or corrected) instances; ``ValueError`` when there is none, or when
+    a reviewed instance's proxy was deleted (its correction would silently go missing)."""
+    missing = reviewed_proxies_missing(scene)
+    if missing:
+        listed = "; ".join(f"track {t} (frames {', '.join(map(str, sorted(f)[:6]))}{' ...' if len(f) > 6 else ''})"
+                           for t, f in sorted(missing.items()))
+        raise ValueError(f"reviewed poses of deleted proxies: {listed}; undo the deletion (Ctrl+Z) or re-import "
+                         "the poses and review them again (nothing was written)")
+    present = set(bio.proxies(scene))
+    reviewed = sum(1 for i in scene.lapose.items if (i.verified or i.corrected) and i.track_id in present)
+    if not reviewed:
+        raise ValueError("no instance is verified or corrected: correct poses (Key corrected pose) or mark them "
+                         "verified first (nothing was written)")
+    return reviewed
+
+
 def export_training(scene, directory: str, only_reviewed: bool = True, split: str = "train",
-                    shape: str = "MESH", sequence: str = "") -> list[str]:
+                    shape: str = "MESH", sequence: str = "", partial_frames: bool = False) -> list[str]:
     """Write NOCS-layout samples (color, coord, mask, depth, meta, label) for reviewed frames.
 
     A frame is exported when every instance in it is verified or corrected (``only_reviewed``), so
-    no object in a training image goes unlabelled.  Each instance's NOCS map and mask are rendered
+    no object in a training image goes unlabelled.  With ``partial_frames`` a frame is exported
+    when at least one of its instances is reviewed, and only the reviewed instances are labelled
+    (rendered into mask, coord and depth; the others are background): right for fine-tuning the
+    pose network on a few corrections, wrong for training a detector.  With ``only_reviewed``,
+    a scene with no reviewed instance, or with a reviewed instance whose proxy was deleted, is
+    refused (``ValueError``) before anything is written.  Each instance's NOCS map and mask are rendered
     with Cycles on the CPU from the category proxy mesh (the generator's shape, NOCS-normalised),
     stretched to the instance's normalised size, at its corrected pose; the label scale is the
     unit-diagonal one (``d·‖s_norm‖``), so NOCS coordinates stay in the unit-diagonal box.  Depth is
@@ -294,6 +326,8 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     ``mug_meta`` entry.  Returns the written prefixes (root-relative).
     """
     root = Path(os.path.abspath(bpy.path.abspath(directory)))
+    if only_reviewed:
+        check_reviewed(scene)
     src = bio.source_path(scene)
     records = bio.frame_records(scene)
     spec = bio.footage(scene)
@@ -321,7 +355,11 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             insts = corrected_instances(scene, frame, snapshot)
             if not insts:
                 continue
-            if only_reviewed and not all(i.verified or i.corrected for i in insts):
+            if only_reviewed and partial_frames:
+                insts = [i for i in insts if i.verified or i.corrected]
+                if not insts:
+                    continue
+            elif only_reviewed and not all(i.verified or i.corrected for i in insts):
                 continue
             image_path = Path(rec["image"])
             if not image_path.is_absolute():

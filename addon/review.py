@@ -176,7 +176,8 @@ def nudge(scene, obj, frame: int, mode: str, axis: str, direction: float, coarse
     else:
         raise ValueError(f"nudge mode must be TRANSLATE or ROTATE, got {mode!r}")
     set_pose(scene, obj, frame, R, t, size)
-    mark(scene, int(obj[bio.TRACK_KEY]), frame, corrected=True)
+    for f in edited_frames(scene, obj, frame):
+        mark(scene, int(obj[bio.TRACK_KEY]), f, corrected=True)
     return True
 
 
@@ -274,12 +275,27 @@ def copy_pose(scene, obj, frame: int, before: int, after: int) -> list[int]:
     return changed
 
 
+def edited_frames(scene, obj, frame: int) -> list[int]:
+    """Frames an edit of the proxy at ``frame`` changes: that frame, or for a fused object's static
+    proxy every frame of the track with a solved camera (one world pose holds in all of them)."""
+    if not bio.is_world_proxy(obj):
+        return [frame]
+    world = bio.imported_world(scene)
+    registered = set() if world is None else {f.frame for f in world.frames if f.T_world_cam is not None}
+    return sorted({frame} | (set(bio.frames_data(obj)) & registered))
+
+
 def key_current(scene, obj, frame: int) -> None:
-    """Key the proxy's current transform (e.g. after a gizmo edit) at ``frame`` and mark it corrected."""
+    """Key the proxy's current transform (e.g. after a gizmo edit) at ``frame`` and mark it corrected.
+
+    A fused object's static proxy is not keyed (its transform is its pose in every frame); the
+    correction is marked in every frame it holds in (:func:`edited_frames`).
+    """
     _require_instance(obj, frame)
-    if not bio.is_world_proxy(obj):   # a static proxy's transform is already its pose in every frame
+    if not bio.is_world_proxy(obj):
         bio.key_pose(obj, frame, obj.location, obj.rotation_quaternion, obj.scale)
-    mark(scene, int(obj[bio.TRACK_KEY]), frame, corrected=True)
+    for f in edited_frames(scene, obj, frame):
+        mark(scene, int(obj[bio.TRACK_KEY]), f, corrected=True)
 
 
 def matrix_from_pose(R, t) -> Matrix:

@@ -33,6 +33,16 @@ def project_box(R: np.ndarray, t: np.ndarray, size: np.ndarray, K: np.ndarray) -
     return project(posed_box_corners(R, t, size), K)
 
 
+def box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two [y1, x1, y2, x2] boxes in pixels (exclusive ends); the same formula serves [x1, y1, x2, y2]."""
+    y1, x1 = max(a[0], b[0]), max(a[1], b[1])
+    y2, x2 = min(a[2], b[2]), min(a[3], b[3])
+    inter = max(0.0, float(y2 - y1)) * max(0.0, float(x2 - x1))
+    area = lambda r: max(0.0, float(r[2] - r[0])) * max(0.0, float(r[3] - r[1]))  # noqa: E731
+    union = area(a) + area(b) - inter
+    return inter / union if union > 0 else 0.0
+
+
 def mask_to_bbox(mask: np.ndarray) -> np.ndarray | None:
     """Tight 2D box ``[y1, x1, y2, x2]`` (x2, y2 exclusive, NOCS label order) of a mask, or None if empty."""
     ys, xs = np.nonzero(np.asarray(mask, dtype=bool))

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lapose.geometry import box_iou  # noqa: F401  (re-exported: the tracker's box overlap)
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
@@ -73,16 +75,6 @@ class _Track:
     bbox: np.ndarray
     mask: np.ndarray | None
     last_frame: int
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two [y1, x1, y2, x2] boxes (exclusive ends); the same formula serves [x1, y1, x2, y2]."""
-    y1, x1 = max(a[0], b[0]), max(a[1], b[1])
-    y2, x2 = min(a[2], b[2]), min(a[3], b[3])
-    inter = max(0.0, float(y2 - y1)) * max(0.0, float(x2 - x1))
-    area = lambda r: max(0.0, float(r[2] - r[0])) * max(0.0, float(r[3] - r[1]))  # noqa: E731
-    union = area(a) + area(b) - inter
-    return inter / union if union > 0 else 0.0
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -1,0 +1,106 @@
+"""Score `lapose run` outputs on generated sequences against the generator's labels (pooled over sequences).
+
+    python bench/closed_loop_score.py RUN_DIR:SEQUENCE_DIR [RUN_DIR:SEQUENCE_DIR ...] [--label NAME]
+    python bench/closed_loop_score.py --report OUT      # a run of examples/closed_loop/run.sh
+
+Each RUN_DIR holds the ``poses.jsonl`` of ``lapose run SEQUENCE_DIR``; SEQUENCE_DIR is a
+``lapose data sequence`` folder (its ``nocs/*_label.pkl`` are the truth).  Matching and errors
+are the project's (:mod:`pipeline.run.accuracy`: same category, best 2D box overlap ≥ 0.5;
+y-axis angle for symmetric objects).  The scorer reads only the written poses and the
+generator's labels, never the model.  Prints one JSON object: instances, share within 10° and
+0.2·d (of the true instances: a missed object counts as a miss), and median rotation (deg) and
+translation (cm) errors of the matched ones.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lapose.formats import nocs_dataset as nd  # noqa: E402
+from lapose.formats.poses import read_poses  # noqa: E402
+from pipeline.run.accuracy import pose_errors  # noqa: E402
+from pipeline.run.inputs import list_frames  # noqa: E402
+
+
+def score_runs(pairs: list[tuple[str, str]]) -> dict:
+    """Pooled errors of every (run folder, sequence folder) pair (see the module docstring)."""
+    rot, t_cm, t_norm = [], [], []
+    truth = predicted = 0
+    for run, seq in pairs:
+        poses = Path(run) / "poses.jsonl"
+        if not poses.is_file():
+            raise FileNotFoundError(f"{poses} not found: run `lapose run {seq} --out {run}` first")
+        refs = list_frames(str(seq))
+        errors = pose_errors(read_poses(poses), refs)
+        rot += list(errors["rot_deg"])
+        t_cm += list(errors["t_cm"])
+        t_norm += list(errors["t_norm"])
+        predicted += errors["predicted"]
+        for prefix in nd.read_list(nd.list_file(seq, "test")):
+            truth += len(nd.read_label(nd.image_files(str(Path(seq) / prefix))["label"])["class_ids"])
+    rot, t_norm = np.asarray(rot), np.asarray(t_norm)
+    hits = int(np.sum((rot <= 10.0) & (t_norm <= 0.2)))
+    return {"sequences": len(pairs), "true_instances": truth, "matched": len(rot), "predicted": predicted,
+            "within_10deg_0.2d": hits / truth if truth else float("nan"),
+            "median_rot_deg": float(np.median(rot)) if len(rot) else float("nan"),
+            "median_t_cm": float(np.median(t_cm)) if len(t_cm) else float("nan"),
+            "median_t_norm": float(np.median(t_norm)) if len(t_norm) else float("nan")}
+
+
+def report(out: str) -> dict:
+    """Gather one run.sh run's files (scores, fine-tune summary, annotations) into OUT/result.json and
+    print them; the last line is ``closed loop: before X% after Y%``."""
+    folder = Path(out)
+    notes = [json.loads(line) for line in (folder / "annotations.jsonl").read_text().splitlines() if line.strip()]
+    result = {name: json.loads((folder / f"{file}.json").read_text())
+              for name, file in (("before", "score_before"), ("after", "score_after"), ("train", "train"))}
+    result["corrections"] = sum(n["corrections"] for n in notes)
+    result["labelled_instances"] = sum(n["reviewed_instances"] for n in notes)
+    result["samples"] = sum(n["new_prefixes"] for n in notes)
+    (folder / "result.json").write_text(json.dumps(result, indent=1) + "\n")
+    train = result["train"]
+    print(f"corrections: {result['corrections']} (labelling {result['labelled_instances']} instances in "
+          f"{result['samples']} frames); fine-tune: {train['steps']} steps, {train['seconds']} s")
+    for name in ("before", "after"):
+        r = result[name]
+        print(f"{name}: {100 * r['within_10deg_0.2d']:.1f} % of {r['true_instances']} held-out instances within "
+              f"10 deg and 0.2 d; medians {r['median_rot_deg']:.1f} deg, {r['median_t_cm']:.2f} cm")
+    print(f"closed loop: before {100 * result['before']['within_10deg_0.2d']:.1f}% "
+          f"after {100 * result['after']['within_10deg_0.2d']:.1f}%")
+    return result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("pairs", nargs="*", metavar="RUN_DIR:SEQUENCE_DIR")
+    p.add_argument("--label", default="", help="a name printed with the figures")
+    p.add_argument("--report", metavar="OUT", default=None,
+                   help="instead: summarise the run.sh run in OUT (writes OUT/result.json)")
+    args = p.parse_args(argv)
+    if args.report:
+        report(args.report)
+        return 0
+    if not args.pairs:
+        p.error("give RUN_DIR:SEQUENCE_DIR pairs or --report OUT")
+    pairs = []
+    for text in args.pairs:
+        run, sep, seq = text.partition(":")
+        if not sep:
+            p.error(f"{text!r}: expected RUN_DIR:SEQUENCE_DIR")
+        pairs.append((run, seq))
+    result = score_runs(pairs)
+    if args.label:
+        result = {"label": args.label, **result}
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

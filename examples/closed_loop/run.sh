@@ -1,0 +1,111 @@
+#!/usr/bin/env bash
+# The closed loop, end to end: new-domain footage -> model poses -> a scripted annotator corrects the most
+# uncertain ones in Blender (the add-on, from its zip) -> fine-tune on the exported samples (+ replay) ->
+# re-run on held-out footage of the same domain, scored against the generator's labels.
+#
+# Usage: examples/closed_loop/run.sh [--quick] [OUT]        (default OUT: out/examples/closed_loop[_quick])
+# Environment (defaults in brackets; full / --quick):
+#   LOOP_DATA   where the sequences are rendered [OUT/data]; rendering resumes, so a second run reuses them
+#   K_PER_SEQ   instances corrected per correction sequence, most uncertain first [4 / 12]
+#   STEPS       fine-tune steps [600 / 60];  TIME_MIN: wall-clock cap of the fine-tune in minutes [15 / 3]
+#   BATCH       fine-tune batch size [16 / 8]
+#   REPLAY      NOCS-layout training root mixed in (the original training data, e.g. /work/data/bench);
+#               empty: a small replay set is rendered by command + seed (REPLAY_IMAGES [64 / 8] images of the
+#               original training data's generator settings: seed 2024, plain look, 320x240; 0: no replay)
+#   REPLAY_MIX  weight of the replay data against the corrections [1]
+#   BASE        the model to fine-tune [models/lapose_default.pt]; it is only read; PRESET: its preset [small]  SCALE: the scale net used
+#               by every run, before and after [models/scale_default.pt when present]
+#   CORRECT_FUSE  `lapose run --fuse` of the sequences to correct [on]: with the solved world (world.json) the
+#               add-on shows one proxy per object and one correction counts for all its frames; off: per frame
+#   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
+# The last line is `closed loop: before X% after Y%` (share of held-out instances within 10 deg and 0.2 d).
+# OUT/result.json holds every figure; OUT/train/model.pt is the fine-tuned model.
+set -euo pipefail
+QUICK=0
+if [ "${1:-}" = "--quick" ]; then QUICK=1; shift; fi
+if [ $QUICK = 1 ]; then OUT=${1:-out/examples/closed_loop_quick}; else OUT=${1:-out/examples/closed_loop}; fi
+LAPOSE=${LAPOSE:-.venv/bin/lapose}
+PYTHON=${PYTHON:-.venv/bin/python}
+BASE=${BASE:-models/lapose_default.pt}
+PRESET=${PRESET:-small}
+INTRINSICS=${INTRINSICS:-real275}
+SCALE=${SCALE:-models/scale_default.pt}
+CORRECT_FUSE=${CORRECT_FUSE:-on}
+DATA=${LOOP_DATA:-$OUT/data}
+REPLAY=${REPLAY:-}
+REPLAY_MIX=${REPLAY_MIX:-1}
+if [ $QUICK = 1 ]; then
+  CORRECT_SEEDS=(101); HELDOUT_SEEDS=(201); FRAMES=${FRAMES:-8}; OBJECTS=${OBJECTS:-3}
+  K_PER_SEQ=${K_PER_SEQ:-12}; STEPS=${STEPS:-60}; TIME_MIN=${TIME_MIN:-3}; BATCH=${BATCH:-8}
+  REPLAY_IMAGES=${REPLAY_IMAGES:-8}
+else
+  CORRECT_SEEDS=(101 102 103 104 105); HELDOUT_SEEDS=(201 202 203 204 205 206); FRAMES=${FRAMES:-12}; OBJECTS=${OBJECTS:-4}
+  K_PER_SEQ=${K_PER_SEQ:-4}; STEPS=${STEPS:-600}; TIME_MIN=${TIME_MIN:-15}; BATCH=${BATCH:-16}
+  REPLAY_IMAGES=${REPLAY_IMAGES:-64}
+fi
+if [ ! -f "$BASE" ]; then echo "closed loop: error: base model $BASE not found" >&2; exit 2; fi
+if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
+mkdir -p "$OUT" "$DATA"
+log() { echo "[$(date +%H:%M:%S)] $*"; }
+
+# 1. The new domain: the varied look (photo tables, textured/patterned materials, HDRI light, camera blur,
+#    noise, white balance, JPEG) along hand-held paths, REAL275 640x480 intrinsics, 1 sample + fast denoiser.
+#    Every sequence is one command with its seed; the default model saw only the plain look.
+render() {  # render SET SEED
+  local dir="$DATA/$1/seq$2"
+  nice -n 5 "$LAPOSE" data sequence --out "$dir" --frames $FRAMES --objects $OBJECTS --seed "$2" --appearance varied \
+    --intrinsics "$INTRINSICS" \
+    --path handheld --sweep 90 --quality fast --workers 1 --no-progress > "$dir.render.json"
+}
+log "rendering ${#CORRECT_SEEDS[@]} sequence(s) to correct and ${#HELDOUT_SEEDS[@]} held out ($FRAMES frames, $OBJECTS objects)"
+mkdir -p "$DATA/correct" "$DATA/heldout"
+for s in "${CORRECT_SEEDS[@]}"; do render correct "$s"; done
+for s in "${HELDOUT_SEEDS[@]}"; do render heldout "$s"; done
+
+# 2. The model's poses on all of it (ground-truth masks: the pose network is what is fine-tuned).  The base
+#    model's runs are kept under DATA/poses/<its sha256> and reused by later runs of this script.
+SCALE_ARGS=(); if [ -f "$SCALE" ]; then SCALE_ARGS=(--scale-ckpt "$SCALE"); fi
+posed() {  # posed CKPT RUN_FOLDER SET SEED FUSE
+  if [ ! -f "$2/poses.jsonl" ]; then
+    nice -n 5 "$LAPOSE" run "$DATA/$3/seq$4" --ckpt "$1" "${SCALE_ARGS[@]}" --gt-masks --fuse "$5" --no-overlays \
+      --progress none --overwrite --out "$2" > /dev/null
+  fi
+}
+BEFORE="$DATA/poses/$(sha256sum "$BASE" | cut -c1-16)"
+log "lapose run with $BASE (cached in $BEFORE)"
+for s in "${CORRECT_SEEDS[@]}"; do posed "$BASE" "$BEFORE/correct-fuse-$CORRECT_FUSE/seq$s" correct "$s" "$CORRECT_FUSE"; done
+for s in "${HELDOUT_SEEDS[@]}"; do posed "$BASE" "$BEFORE/heldout/seq$s" heldout "$s" off; done
+
+# 3. The scripted annotator: the add-on from its zip, most uncertain first, K corrections per sequence.
+"$LAPOSE" addon build --out "$OUT/addon" > /dev/null
+ZIP=$(ls "$OUT"/addon/lapose_studio-*.zip)
+log "annotating: $K_PER_SEQ correction(s) per sequence"
+: > "$OUT/annotations.jsonl"
+for s in "${CORRECT_SEEDS[@]}"; do
+  nice -n 5 "$PYTHON" examples/closed_loop/annotate.py --zip "$ZIP" --poses "$BEFORE/correct-fuse-$CORRECT_FUSE/seq$s/poses.jsonl" \
+    --truth "$DATA/correct/seq$s/poses_gt.jsonl" --corrections "$K_PER_SEQ" --samples "$OUT/samples" \
+    --sequence "seq$s" | tail -n 1 >> "$OUT/annotations.jsonl"
+done
+
+# 4. Fine-tune from the base model on the exported samples plus replay of the original training data.
+REPLAY_ARGS=()
+if [ -z "$REPLAY" ] && [ "$REPLAY_IMAGES" -gt 0 ]; then
+  REPLAY="$DATA/replay"
+  log "rendering $REPLAY_IMAGES replay images (the original training data's settings, seed 2024)"
+  nice -n 5 "$LAPOSE" data generate --out "$REPLAY" --images "$REPLAY_IMAGES" --seed 2024 --split train \
+    --intrinsics 295.50625,295.083875,161.0125,121.80542,320,240 --quality balanced --workers 1 --no-progress > /dev/null
+fi
+if [ -n "$REPLAY" ]; then REPLAY_ARGS=(--data "$REPLAY" --mix "1:$REPLAY_MIX"); fi
+log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
+nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
+  --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
+  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --precision auto \
+  --no-progress | tail -n 1 > "$OUT/train.json"
+
+# 5. Held-out footage again, with the fine-tuned model; score both.
+log "lapose run with the fine-tuned model"
+for s in "${HELDOUT_SEEDS[@]}"; do posed "$OUT/train/model.pt" "$OUT/after/heldout/seq$s" heldout "$s" off; done
+pairs() { for s in "${HELDOUT_SEEDS[@]}"; do echo "$1/heldout/seq$s:$DATA/heldout/seq$s"; done; }
+"$PYTHON" bench/closed_loop_score.py $(pairs "$BEFORE") --label before > "$OUT/score_before.json"
+"$PYTHON" bench/closed_loop_score.py $(pairs "$OUT/after") --label after > "$OUT/score_after.json"
+"$PYTHON" bench/closed_loop_score.py --report "$OUT"   # writes OUT/result.json; last line: closed loop: ...

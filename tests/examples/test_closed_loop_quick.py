@@ -1,0 +1,49 @@
+"""examples/closed_loop/run.sh --quick, plumbing only: tiny renders, an untrained tiny model, 2 fine-tune steps.
+
+Every stage runs for real (render, `lapose run`, the scripted annotator in headless Blender with
+the add-on installed from its zip, export, `lapose train --init`, re-run, scoring); the figures
+mean nothing here (random weights), only that the loop is wired and prints its last line.
+"""
+import hashlib
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+
+pytestmark = [pytest.mark.blender, pytest.mark.slow]
+
+
+def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
+    pytest.importorskip("bpy")
+    from lapose.model.checkpoint import write_random_checkpoint
+
+    base = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
+    digest = hashlib.sha256(Path(base).read_bytes()).hexdigest()
+    out = tmp_path / "loop"
+    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": base, "PRESET": "tiny",
+           "SCALE": "", "LOOP_DATA": str(tmp_path / "data"), "FRAMES": "2", "OBJECTS": "2",
+           "INTRINSICS": "200,200,96,72,192,144", "CORRECT_FUSE": "off", "K_PER_SEQ": "3", "STEPS": "2",
+           "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny")}
+    proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    last = proc.stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"closed loop: before \d+\.\d% after \d+\.\d%", last), last
+    result = json.loads((out / "result.json").read_text())
+    notes = [json.loads(line) for line in (out / "annotations.jsonl").read_text().splitlines()]
+    assert result["corrections"] >= 1 and result["samples"] >= 1
+    assert notes[0]["reviewed_instances"] == result["corrections"]   # per frame: one correction, one instance
+    assert result["train"]["steps"] == 2 and (out / "train" / "model.pt").is_file()
+    assert result["before"]["true_instances"] == result["after"]["true_instances"] >= 1
+    assert hashlib.sha256(Path(base).read_bytes()).hexdigest() == digest     # the base model is only read
+    # A second run into the same OUT is refused before any work (the first run's model stays).
+    again = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "already holds a run" in again.stderr
