@@ -8,6 +8,12 @@
 * :mod:`.check_set` — ``boxes.json`` of a real-photo check set (hand-drawn boxes per photo,
   with source and licence; ``examples/real_photos/``).
 * :mod:`.png` — a numpy PNG writer for code that runs without OpenCV (the add-on).
+* :mod:`.coco` — COCO instance annotations / results JSON (RLE and polygon masks, categories).
+* :mod:`.bop` — BOP camera files (``camera*.json``, ``scene_camera.json``) and the BOP'19 results CSV.
+* :mod:`.detections` — the instance record every detections source yields.
+* :mod:`.image` — still images (PNG, JPEG, EXR, TIFF) read as uint8 RGB with OpenImageIO.
+* :mod:`.world` — ``world.json`` of a fused sequence; :mod:`.atomic` — atomic writes;
+  :mod:`.safe_pickle` — the restricted unpickler for every user pickle.
 
 Import the module you need (``from lapose.formats import poses``); this package imports nothing.
 """

@@ -23,3 +23,7 @@ class InstanceDetection:
     bbox: np.ndarray
     mask: np.ndarray
     score: float
+
+
+class DetectionsFormatError(ValueError):
+    """A detections file is malformed; the message names the file and the problem."""

@@ -21,12 +21,13 @@ import numpy as np
 from lapose.categories import CATEGORIES
 from lapose.device import DEFAULT_DEVICE
 from lapose.formats.atomic import atomic_write_bytes
+from lapose.formats.coco import rle_encode
 from lapose.formats.poses import read_poses
 
 from .box_track import BoxTrackConfig, box_mask, check_box, follow_box
-from .detections import rle_encode
 from .inputs import FrameReader, list_frames
-from .runner import RunConfig, RunSummary, run_pipeline
+from .config import RunConfig
+from .runner import RunSummary, run_pipeline
 from .tracking import TrackerConfig
 
 RECORD_FILE = "added_object.json"

@@ -1,4 +1,5 @@
-"""Camera intrinsics for a run: ``camera.json``, BOP camera files, or a field of view.
+"""Camera intrinsics for a run: ``camera.json``, BOP camera files (read by :mod:`lapose.formats.bop`),
+or a field of view.
 
 Accepted files:
 
@@ -16,13 +17,10 @@ work; a ``camera.json`` is for one size only.
 """
 from __future__ import annotations
 
-import json
-import math
 import os
 from dataclasses import dataclass, field, replace
 
-import numpy as np
-
+from lapose.formats import bop
 from lapose.geometry import Intrinsics
 
 #: File names looked for inside the input folder when no camera is given.
@@ -60,7 +58,7 @@ class CameraModel:
                 intr = self.per_image[key]
                 if size is not None and (intr.width, intr.height) != tuple(size):
                     intr = replace(intr, width=int(size[0]), height=int(size[1]))
-                    _check_principal_point(intr, self.source, f"cam_K of image {key}")
+                    bop.check_principal_point(intr, self.source, f"cam_K of image {key}")
                 return intr
             if self.default is None:
                 raise ValueError(f"{self.source}: no cam_K for image id {key} (frame {name!r}); expected one "
@@ -80,90 +78,11 @@ class CameraModel:
         return out
 
 
-def _read_json(path: str) -> object:
-    try:
-        with open(path, encoding="utf-8") as fh:
-            return json.load(fh)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"camera file {path!r} is not valid JSON: {exc}") from exc
-
-
-def _number(value: object, path: str, field_name: str) -> float:
-    """A finite real number from a camera file (not a string, bool or null), else an error naming the field."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"camera file {path!r}: field {field_name!r} must be a number, got {json.dumps(value)}")
-    if not math.isfinite(value):
-        raise ValueError(f"camera file {path!r}: field {field_name!r} must be finite, got {value}")
-    return float(value)
-
-
-def _pixels(value: object, path: str, field_name: str) -> int:
-    """A positive whole number of pixels (``640`` or ``640.0``), else an error naming the field."""
-    number = _number(value, path, field_name)
-    if number <= 0 or number != int(number):
-        raise ValueError(f"camera file {path!r}: field {field_name!r} must be a positive whole number of pixels, "
-                         f"got {json.dumps(value)}")
-    return int(number)
-
-
-def _matrix(value: object, path: str, field_name: str) -> np.ndarray:
-    """A 3x3 (or 9 numbers) K of finite numbers, else an error naming the field and the expected form."""
-    form = "a 3x3 list of numbers [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]" if field_name == "K" else "9 numbers"
-    flat = value if isinstance(value, list) else None
-    if flat is not None and all(isinstance(row, list) for row in flat):
-        flat = [v for row in flat for v in row] if all(len(row) == 3 for row in flat) and len(flat) == 3 else None
-    if flat is None or len(flat) != 9:
-        raise ValueError(f"camera file {path!r}: field {field_name!r} must be {form}, got {json.dumps(value)[:80]}")
-    numbers = [_number(v, path, f"{field_name}[{i // 3}][{i % 3}]") for i, v in enumerate(flat)]
-    return np.array(numbers, dtype=np.float64).reshape(3, 3)
-
-
-def _intrinsics(K: np.ndarray, width: int, height: int, path: str, field_name: str) -> Intrinsics:
-    try:
-        intr = Intrinsics.from_K(K, width, height)
-    except ValueError as exc:
-        raise ValueError(f"camera file {path!r}: field {field_name!r}: {exc}") from None
-    _check_principal_point(intr, path, field_name)
-    return intr
-
-
-def _check_principal_point(intr: Intrinsics, path: str, field_name: str) -> None:
-    if not (0.0 <= intr.cx <= intr.width and 0.0 <= intr.cy <= intr.height):
-        raise ValueError(f"camera file {path!r}: principal point ({intr.cx:g}, {intr.cy:g}) in {field_name!r} lies "
-                         f"outside the {intr.width}x{intr.height} image; expected 0 <= cx <= width and "
-                         f"0 <= cy <= height (wrong camera file?)")
-
-
 def load_camera_file(path: str, frame_size: tuple[int, int]) -> CameraModel:
-    """Parse a camera file and check it against ``frame_size`` = (width, height) of the frames."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"camera file {path!r} does not exist")
-    data = _read_json(path)
-    width, height = frame_size
-    if isinstance(data, dict) and "K" in data:
-        for key in ("width", "height"):
-            if key not in data:
-                raise ValueError(f"camera file {path!r} lacks {key!r}: expected keys K, width, height")
-        cam = CameraModel(_intrinsics(_matrix(data["K"], path, "K"), _pixels(data["width"], path, "width"),
-                                      _pixels(data["height"], path, "height"), path, "K"), source=path)
-    elif isinstance(data, dict) and {"fx", "fy", "cx", "cy"} <= set(data):
-        if "width" not in data or "height" not in data:
-            raise ValueError(f"camera file {path!r} lacks 'width'/'height'")
-        fx, fy, cx, cy = (_number(data[k], path, k) for k in ("fx", "fy", "cx", "cy"))
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        cam = CameraModel(_intrinsics(K, _pixels(data["width"], path, "width"), _pixels(data["height"], path, "height"),
-                                      path, "fx, fy, cx, cy"), source=path)
-    elif isinstance(data, dict) and data and all(isinstance(v, dict) and "cam_K" in v for v in data.values()):
-        per_image = {}
-        for key, entry in data.items():
-            if not str(key).isdigit():
-                raise ValueError(f"scene_camera file {path!r}: image id {key!r} is not an integer")
-            K = _matrix(entry["cam_K"], path, f"{key}.cam_K")
-            per_image[int(key)] = _intrinsics(K, width, height, path, f"{key}.cam_K")
-        cam = CameraModel(None, per_image, source=path)
-    else:
-        raise ValueError(f"camera file {path!r} is neither camera.json (K, width, height), a BOP camera file "
-                         f"(fx, fy, cx, cy, width, height) nor a BOP scene_camera.json (cam_K per image)")
+    """Parse a camera file (:func:`lapose.formats.bop.read_camera_file`) and check it against
+    ``frame_size`` = (width, height) of the frames."""
+    default, per_image = bop.read_camera_file(path, frame_size)
+    cam = CameraModel(default, per_image, source=path)
     if cam.default is not None:
         check_size(cam.default, frame_size, path)
     return cam

@@ -29,103 +29,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from lapose.categories import CATEGORIES
 from lapose.formats import nocs_dataset as nd
-from lapose.formats.detections import InstanceDetection
+from lapose.formats import coco as coco_format
+from lapose.formats.detections import DetectionsFormatError, InstanceDetection
 from lapose.formats.nocs_results import load_results_pickle
 from lapose.geometry import mask_to_bbox
 
 from .inputs import FrameRef, natural_key
-
-
-class DetectionsFormatError(ValueError):
-    """The detections file is malformed; the message names the file and the problem."""
-
-
-# ---------------------------------------------------------------------------- COCO RLE
-def rle_decode(rle: dict) -> np.ndarray:
-    """Decode a COCO RLE ``{"size": [h, w], "counts": str | list}`` into an (h, w) bool mask."""
-    h, w = (int(v) for v in rle["size"])
-    counts = rle["counts"]
-    if isinstance(counts, (bytes, str)):
-        counts = _rle_counts_from_string(counts.decode("ascii") if isinstance(counts, bytes) else counts)
-    counts = np.asarray(counts, dtype=np.int64)
-    if (counts < 0).any() or counts.sum() != h * w:
-        raise ValueError(f"RLE counts sum to {int(counts.sum())}, expected h*w = {h * w}")
-    values = np.arange(len(counts)) % 2 == 1  # runs alternate, starting with background
-    flat = np.repeat(values, counts)
-    return flat.reshape((w, h)).T.copy()  # column-major, as pycocotools
-
-
-def rle_encode(mask: np.ndarray) -> dict:
-    """Encode an (h, w) bool mask as a compressed COCO RLE (inverse of :func:`rle_decode`)."""
-    mask = np.asarray(mask, dtype=bool)
-    h, w = mask.shape
-    flat = mask.T.reshape(-1).astype(np.int8)
-    change = np.flatnonzero(np.diff(flat)) + 1
-    bounds = np.concatenate([[0], change, [flat.size]])
-    counts = np.diff(bounds).tolist()
-    if flat.size and flat[0] == 1:
-        counts = [0] + counts
-    return {"size": [h, w], "counts": _rle_counts_to_string(counts)}
-
-
-def _rle_counts_from_string(text: str) -> list[int]:
-    """pycocotools' LEB128-like string decoding (5 bits a char, delta against counts[i-2])."""
-    counts: list[int] = []
-    pos = 0
-    while pos < len(text):
-        value, shift, more = 0, 0, True
-        while more:
-            if pos >= len(text):
-                raise ValueError("truncated RLE string")
-            c = ord(text[pos]) - 48
-            value |= (c & 0x1F) << (5 * shift)
-            more = bool(c & 0x20)
-            pos += 1
-            shift += 1
-            if not more and (c & 0x10):
-                value |= -1 << (5 * shift)
-        if len(counts) > 2:
-            value += counts[-2]
-        counts.append(value)
-    return counts
-
-
-def _rle_counts_to_string(counts: list[int]) -> str:
-    chars = []
-    for i, count in enumerate(counts):
-        value = count - counts[i - 2] if i > 2 else count
-        more = True
-        while more:
-            c = value & 0x1F
-            value >>= 5
-            more = (value != -1) if (c & 0x10) else (value != 0)
-            if more:
-                c |= 0x20
-            chars.append(chr(c + 48))
-    return "".join(chars)
-
-
-def polygons_to_mask(polygons: list, height: int, width: int) -> np.ndarray:
-    """Rasterise COCO polygons ``[[x1, y1, x2, y2, ...], ...]`` (pixel coordinates) to a bool mask."""
-    canvas = np.zeros((height, width), dtype=np.uint8)
-    for poly in polygons:
-        if not isinstance(poly, (list, tuple)) or any(isinstance(v, (bool, str)) or v is None for v in poly):
-            raise ValueError("each polygon must be a flat list of numbers [x1, y1, x2, y2, ...]")
-        pts = np.asarray(poly, dtype=np.float64)
-        if pts.ndim != 1 or pts.size % 2:
-            raise ValueError(f"polygon has {pts.size} coordinates; expected an even count [x1, y1, x2, y2, ...]")
-        pts = pts.reshape(-1, 2)
-        if len(pts) < 3:
-            raise ValueError(f"polygon with {len(pts)} points (need at least 3)")
-        if not np.all(np.isfinite(pts)):
-            raise ValueError("polygon has a NaN or infinite coordinate")
-        cv2.fillPoly(canvas, [np.round(pts).astype(np.int32)], 1)
-    return canvas.astype(bool)
 
 
 # ---------------------------------------------------------------------------- the set
@@ -177,23 +90,6 @@ def _numeric_lookup(frames: list[FrameRef]) -> dict[int, int]:
     return lookup
 
 
-def _integer(value: object, where: str, field_name: str) -> int:
-    """An integer field of a detections file (``3`` or ``3.0``), else an error naming the field."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-            (isinstance(value, float) and not (np.isfinite(value) and value == int(value))):
-        raise DetectionsFormatError(f"{where}: '{field_name}' must be an integer, got {json.dumps(value)[:40]}")
-    return int(value)
-
-
-def _score(value: object, where: str) -> float:
-    """A detection score: a finite number in [0, 1]."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise DetectionsFormatError(f"{where}: 'score' must be a finite number in [0, 1], got {json.dumps(value)[:40]}")
-    if not 0.0 <= float(value) <= 1.0:
-        raise DetectionsFormatError(f"{where}: 'score' {value} is outside [0, 1]")
-    return float(value)
-
-
 def _check_instance(det: InstanceDetection, where: str) -> InstanceDetection:
     if not 1 <= det.class_id <= len(CATEGORIES):
         raise DetectionsFormatError(f"{where}: class id {det.class_id} is not a NOCS class id 1..{len(CATEGORIES)}")
@@ -203,125 +99,68 @@ def _check_instance(det: InstanceDetection, where: str) -> InstanceDetection:
 
 
 # ---------------------------------------------------------------------------- COCO JSON
-def _coco_mask(seg, height: int | None, width: int | None, where: str) -> np.ndarray:
-    if isinstance(seg, dict):
-        if "size" not in seg or "counts" not in seg:
-            raise DetectionsFormatError(f"{where}: RLE segmentation needs 'size' and 'counts'")
-        try:
-            return rle_decode(seg)
-        except (ValueError, TypeError) as exc:
-            raise DetectionsFormatError(f"{where}: bad RLE mask: {exc}") from exc
-    if isinstance(seg, list):
-        if height is None or width is None:
-            raise DetectionsFormatError(f"{where}: polygon masks need the image 'width' and 'height' in 'images'")
-        try:
-            return polygons_to_mask(seg, height, width)
-        except (ValueError, TypeError) as exc:
-            raise DetectionsFormatError(f"{where}: bad polygon: {exc}") from exc
-    raise DetectionsFormatError(f"{where}: instance has no mask ('segmentation' must be RLE or polygons)")
+def _coco_frames(coco: coco_format.CocoFile, frames: list[FrameRef]) -> tuple[dict[int, int], dict[int, tuple[int, int]]]:
+    """(COCO image id → frame index, image id → (width, height)) of the images that are input frames."""
+    if coco.images is None:
+        return _numeric_lookup(frames), {}
+    by_name = _frame_lookup(frames)
+    image_to_frame: dict[int, int] = {}
+    image_sizes: dict[int, tuple[int, int]] = {}
+    unmatched = []
+    for image in coco.images:
+        base = os.path.basename(image.file_name)
+        stem = os.path.splitext(base)[0]
+        index = by_name.get(base, by_name.get(stem, by_name.get(re.sub(r"_color$", "", stem))))
+        if index is None:
+            unmatched.append(base)
+            continue
+        image_to_frame[image.id] = index
+        size = coco_format.image_size(image, coco.path)
+        if size is not None:
+            image_sizes[image.id] = size
+    if coco.images and not image_to_frame:
+        raise DetectionsFormatError(f"{coco.path}: none of its {len(coco.images)} images matches an input frame by "
+                                    f"file name (first: {unmatched[0]!r})")
+    return image_to_frame, image_sizes
+
+
+def _coco_loader(entries: list[tuple[coco_format.CocoAnnotation, int | None, int | None]]):
+    def load() -> list[InstanceDetection]:
+        out = []
+        for ann, h, w in entries:
+            mask = coco_format.decode_segmentation(ann.entry.get("segmentation"), h, w, ann.where)
+            bbox = mask_to_bbox(mask)
+            if bbox is None:
+                continue  # an empty mask carries no instance
+            out.append(InstanceDetection(ann.class_id, bbox, mask, float(ann.entry.get("score", 1.0))))
+        return out
+    return load
 
 
 def _load_coco(path: str, data, frames: list[FrameRef]) -> DetectionSet:
-    if isinstance(data, list):
-        annotations, images, categories = data, None, None
-    elif isinstance(data, dict) and "annotations" in data:
-        annotations, images, categories = data["annotations"], data.get("images"), data.get("categories")
-    else:
-        raise DetectionsFormatError(f"{path}: COCO file needs an 'annotations' list (or be a list of results)")
-    if not isinstance(annotations, list):
-        raise DetectionsFormatError(f"{path}: 'annotations' must be a list")
-
-    class_of: dict[int, int | None] | None = None
-    if categories is not None:
-        class_of = {}
-        for cat in categories:
-            if not isinstance(cat, dict) or "id" not in cat or "name" not in cat:
-                raise DetectionsFormatError(f"{path}: every category needs 'id' and 'name'")
-            name = str(cat["name"]).lower()
-            class_of[_integer(cat["id"], f"{path}: category {cat['name']!r}", "id")] = \
-                CATEGORIES.index(name) + 1 if name in CATEGORIES else None
-
-    image_to_frame: dict[int, int] = {}
-    image_sizes: dict[int, tuple[int, int]] = {}
-    if images is not None:
-        by_name = _frame_lookup(frames)
-        unmatched = []
-        for img in images:
-            if not isinstance(img, dict) or "id" not in img or "file_name" not in img:
-                raise DetectionsFormatError(f"{path}: every image needs 'id' and 'file_name'")
-            if not isinstance(img["file_name"], str) or not img["file_name"]:
-                raise DetectionsFormatError(f"{path}: image {img['id']!r}: 'file_name' must be a non-empty string")
-            img_where = f"{path}: image {img['file_name']!r}"
-            image_id = _integer(img["id"], img_where, "id")
-            base = os.path.basename(str(img["file_name"]))
-            stem = os.path.splitext(base)[0]
-            index = by_name.get(base, by_name.get(stem, by_name.get(re.sub(r"_color$", "", stem))))
-            if index is None:
-                unmatched.append(base)
-                continue
-            image_to_frame[image_id] = index
-            if "width" in img and "height" in img:
-                w, h = (_integer(img[k], img_where, k) for k in ("width", "height"))
-                if w <= 0 or h <= 0:
-                    raise DetectionsFormatError(f"{img_where}: 'width' and 'height' must be positive, got {w}x{h}")
-                image_sizes[image_id] = (w, h)
-        if images and not image_to_frame:
-            raise DetectionsFormatError(f"{path}: none of its {len(images)} images matches an input frame by file "
-                                        f"name (first: {unmatched[0]!r})")
-    else:
-        image_to_frame = _numeric_lookup(frames)
-
-    known_ids = {_integer(im["id"], path, "id") for im in images} if images is not None else set()
-    per_frame: dict[int, list[tuple[dict, str]]] = {}
-    skipped = 0
+    """Check a COCO file whole (:mod:`lapose.formats.coco`) against the frames; masks decode per frame."""
+    coco = coco_format.read_coco(path, data)
+    image_to_frame, image_sizes = _coco_frames(coco, frames)
+    known_ids = {image.id for image in coco.images} if coco.images is not None else set()
+    per_frame: dict[int, list] = {}
+    skipped = [0]
     declared_size = None
-    for i, ann in enumerate(annotations):
-        where = f"{path}: annotation {i}"
-        if not isinstance(ann, dict) or "image_id" not in ann or "category_id" not in ann:
-            raise DetectionsFormatError(f"{where} needs 'image_id' and 'category_id'")
-        cat_id = _integer(ann["category_id"], where, "category_id")
-        if class_of is not None:
-            if cat_id not in class_of:
-                raise DetectionsFormatError(f"{where}: category_id {cat_id} is not in 'categories'")
-            class_id = class_of[cat_id]
-            if class_id is None:
-                skipped += 1
-                continue
-        else:
-            class_id = cat_id
-        image_id = _integer(ann["image_id"], where, "image_id")
-        if image_id not in image_to_frame:
-            if images is not None and image_id not in known_ids:
-                raise DetectionsFormatError(f"{where}: image_id {image_id} is not in 'images'")
-            skipped += 1
+    for ann in coco_format.annotations(coco, skipped):
+        if ann.image_id not in image_to_frame:
+            if coco.images is not None and ann.image_id not in known_ids:
+                raise DetectionsFormatError(f"{ann.where}: image_id {ann.image_id} is not in 'images'")
+            skipped[0] += 1
             continue
-        h = w = None
-        if image_id in image_sizes:
-            w, h = image_sizes[image_id]
-        seg = ann.get("segmentation")
-        mask = _coco_mask(seg, h, w, where)  # validates now; decoded again per frame
+        w, h = image_sizes.get(ann.image_id, (None, None))
+        mask = coco_format.decode_segmentation(ann.entry.get("segmentation"), h, w, ann.where)  # checked now
         if h is not None and mask.shape != (h, w):
-            raise DetectionsFormatError(f"{where}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is {w}x{h}")
+            raise DetectionsFormatError(f"{ann.where}: mask is {mask.shape[1]}x{mask.shape[0]} but the image is {w}x{h}")
         declared_size = declared_size or (mask.shape[1], mask.shape[0])
-        score = _score(ann.get("score", 1.0), where)
-        _check_instance(InstanceDetection(class_id, np.zeros(4, np.int64), mask, score), where)
-        entry = dict(ann, _class_id=class_id, _h=h, _w=w)
-        per_frame.setdefault(image_to_frame[image_id], []).append((entry, where))
-
-    def make_loader(entries):
-        def load() -> list[InstanceDetection]:
-            out = []
-            for ann, where in entries:
-                mask = _coco_mask(ann.get("segmentation"), ann["_h"], ann["_w"], where)
-                bbox = mask_to_bbox(mask)
-                if bbox is None:
-                    continue  # an empty mask carries no instance
-                out.append(InstanceDetection(ann["_class_id"], bbox, mask, float(ann.get("score", 1.0))))
-            return out
-        return load
-
-    loaders = {index: make_loader(entries) for index, entries in per_frame.items()}
-    return DetectionSet(path, "coco", loaders, skipped=skipped, frame_size=declared_size)
+        score = coco_format.annotation_score(ann.entry, ann.where)
+        _check_instance(InstanceDetection(ann.class_id, np.zeros(4, np.int64), mask, score), ann.where)
+        per_frame.setdefault(image_to_frame[ann.image_id], []).append((ann, h, w))
+    loaders = {index: _coco_loader(entries) for index, entries in per_frame.items()}
+    return DetectionSet(path, "coco", loaders, skipped=skipped[0], frame_size=declared_size)
 
 
 # ---------------------------------------------------------------------------- NOCS pkl

@@ -33,6 +33,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from lapose import __version__
 from lapose.categories import CATEGORIES, category, is_symmetric
+from lapose.formats import bop
 from lapose.formats.atomic import atomic_write_bytes
 from lapose.formats.poses import FramePoses, ModelInfo, PoseFormatError, PoseInstance, check_record, write_poses
 
@@ -950,7 +951,7 @@ def write_exports(prep: PreparedRun, manifest: RunManifest, out: Path, frames_po
     refs = {r.index: r for r in prep.frames}
     im_ids = {fp.frame: int(refs[fp.frame].name) if refs[fp.frame].name.isdigit() else fp.frame for fp in done}
     times = {fp.frame: float((manifest.frame_record(fp.frame) or {}).get("seconds", -1.0)) for fp in done}
-    exports.write_bop_csv(out / "exports", done, im_ids, prep.config.bop_scene_id, times)
+    bop.write_bop_csv(out / "exports", done, im_ids, prep.config.bop_scene_id, times)
     exports.write_nocs_results(out / "exports" / "nocs", done, {fp.frame: refs[fp.frame].name for fp in done},
                                extras)
 

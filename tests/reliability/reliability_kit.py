@@ -48,7 +48,7 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
 
 def coco_detections(frames: list[str], sizes: list[tuple[int, int]] | None = None) -> dict:
     """COCO dataset dict with RLE masks of the boxes of each frame file name."""
-    from pipeline.run.detections import rle_encode
+    from lapose.formats.coco import rle_encode
 
     from lapose.categories import CATEGORIES
 

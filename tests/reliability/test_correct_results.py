@@ -126,7 +126,7 @@ def test_result_truncated_video_is_processed_with_a_warning(ws, tiny_ckpt, capsy
     data = video.read_bytes()
     cut = tmp_path / "cut.avi"
     cut.write_bytes(data[: int(len(data) * 0.6)])  # the index and the last frames are gone
-    from pipeline.run.detections import rle_encode
+    from lapose.formats.coco import rle_encode
 
     from reliability_kit import object_masks
 

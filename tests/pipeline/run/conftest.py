@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lapose.categories import CATEGORIES
-from pipeline.run.detections import rle_encode
+from lapose.formats.coco import rle_encode
 
 WIDTH, HEIGHT = 160, 120
 K = [[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]]

@@ -1,12 +1,13 @@
-"""Detections files: COCO RLE/polygons and NOCS pkls, frame matching, and malformed input."""
+"""Detections files of a run: COCO and NOCS pkls matched to frames, and malformed input (RLE: tests/formats/test_coco.py)."""
 import json
 import pickle
 
 import numpy as np
 import pytest
 
-from pipeline.run.detections import (DetectionsFormatError, _rle_counts_from_string, load_detections, rle_decode,
-                                     rle_encode)
+from lapose.formats.coco import rle_encode
+from lapose.formats.detections import DetectionsFormatError
+from pipeline.run.detections import load_detections
 from pipeline.run.inputs import list_frames
 
 
@@ -18,32 +19,6 @@ def _frames(tmp_path, names=("0000_color.png", "0001_color.png")):
     for n in names:
         cv2.imwrite(str(folder / n), np.zeros((20, 30, 3), np.uint8))
     return list_frames(folder)
-
-
-def _uncompressed_counts(mask):
-    flat = mask.T.reshape(-1)
-    counts, current, run = [], False, 0
-    for v in flat:
-        if v == current:
-            run += 1
-        else:
-            counts.append(run)
-            current, run = v, 1
-    counts.append(run)
-    return counts
-
-
-def test_rle_round_trip_and_uncompressed_counts():
-    rng = np.random.default_rng(1)
-    for _ in range(30):
-        mask = rng.random((17, 23)) < rng.uniform(0.05, 0.95)
-        rle = rle_encode(mask)
-        assert np.array_equal(rle_decode(rle), mask)
-        # the compressed string decodes to the plain column-major run lengths
-        assert _rle_counts_from_string(rle["counts"]) == _uncompressed_counts(mask)
-        assert np.array_equal(rle_decode({"size": [17, 23], "counts": _uncompressed_counts(mask)}), mask)
-    with pytest.raises(ValueError, match="sum"):
-        rle_decode({"size": [4, 4], "counts": [3, 2]})
 
 
 def test_coco_dataset_by_file_name_and_categories(tmp_path):

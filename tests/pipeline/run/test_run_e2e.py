@@ -184,7 +184,7 @@ def test_bad_input_fails_before_work(tmp_path, sequence, tiny_checkpoint, case, 
 def test_video_input_and_results_list(tmp_path, sequence, tiny_checkpoint, capsys):
     import cv2
 
-    from pipeline.run.detections import rle_encode
+    from lapose.formats.coco import rle_encode
 
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (160, 120))

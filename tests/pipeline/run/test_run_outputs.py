@@ -1,4 +1,4 @@
-"""Manifest state handling, atomic writes, BOP/NOCS exports and overlay drawing."""
+"""Manifest state handling, atomic writes, NOCS exports and overlay drawing (BOP CSV: tests/formats/test_bop.py)."""
 import json
 
 import numpy as np
@@ -53,17 +53,6 @@ def test_atomic_write_leaves_no_temp_and_keeps_old_on_failure(tmp_path, monkeypa
     with pytest.raises(OSError):
         atomic_write_bytes(target, b"second")
     assert target.read_bytes() == b"first" and [p.name for p in tmp_path.iterdir()] == ["a.bin"]
-
-
-def test_bop_csv_round_trip(tmp_path):
-    fp = _frame()
-    exports.write_bop_csv(tmp_path, [fp], {0: 42}, scene_id=3, times={0: 0.5})
-    rows = exports.read_bop_csv(tmp_path / "bop_results.csv")
-    assert len(rows) == 2 and rows[0]["scene_id"] == 3 and rows[0]["im_id"] == 42 and rows[0]["obj_id"] == 1
-    assert np.allclose(rows[1]["R"], fp.instances[1].R) and np.allclose(rows[1]["t"], fp.instances[1].t * 1000)
-    assert np.allclose(rows[1]["size"], [80, 200, 80]) and rows[1]["track_id"] == 2 and rows[1]["obj_id"] == 6
-    std_lines = (tmp_path / "bop_results_bop19.csv").read_text().strip().splitlines()
-    assert std_lines[0] == exports.BOP_HEADER and all(len(line.split(",")) == 7 for line in std_lines)
 
 
 def test_nocs_export_is_readable_by_the_metrics_reader(tmp_path):
