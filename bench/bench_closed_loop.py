@@ -70,31 +70,43 @@ def test_split(ckpt: str, out: Path, args) -> dict:
     return {k: m[k] for k in ("10deg", "IoU25", "IoU50", "10deg5cm", "10cm") if k in m}
 
 
+def _share_and_error(score: dict) -> tuple[float, float]:
+    """Share within 10°/0.2·d in % and its binomial standard error (points)."""
+    p, n = score["within_10deg_0.2d"], max(1, score["true_instances"])
+    return 100 * p, 100 * (p * (1 - p) / n) ** 0.5
+
+
 def plot(report: dict, path: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
-    base = 100 * next(iter(report["variants"].values()))["before"]["within_10deg_0.2d"]
+    variants = report["variants"].values()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    base, base_err = _share_and_error(next(iter(variants))["before"])
     for fuse, marker, label in (("on", "o-", "fused sequences (1 correction = every frame)"),
                                 ("off", "s", "per-frame corrections")):
-        rows = sorted((v["corrected_instances"], 100 * v["after"]["within_10deg_0.2d"])
-                      for v in report["variants"].values() if v["correct_fuse"] == fuse and v["time_budget_min"] == 10.0)
+        rows = sorted((v["corrected_instances"], *_share_and_error(v["after"]))
+                      for v in variants if v["correct_fuse"] == fuse and v["time_budget_min"] == 10.0)
+        if fuse == "on":
+            rows = [(0, base, base_err)] + rows
         if rows:
-            left.plot([0] + [r[0] for r in rows], [base] + [r[1] for r in rows], marker, label=label)
+            left.errorbar([r[0] for r in rows], [r[1] for r in rows], yerr=[r[2] for r in rows], fmt=marker,
+                          capsize=3, label=label)
     left.set_xlabel("corrected instances (annotator actions)")
-    left.set_ylabel("held-out within 10° / 0.2·d (%)")
+    left.set_ylabel("held-out within 10° / 0.2·d (%, ±1 s.e.)")
     left.set_title("vs corrections (10-min fine-tune)")
     left.legend(fontsize=8)
-    rows = sorted((v["train"]["seconds"] / 60.0, 100 * v["after"]["within_10deg_0.2d"])
-                  for v in report["variants"].values() if v["correct_fuse"] == "on" and v["corrections_per_sequence"] == 4)
-    right.plot([0] + [r[0] for r in rows], [base] + [r[1] for r in rows], "o-")
-    right.set_xlabel("fine-tune wall time (min, 2 shared cores)")
-    right.set_title("vs minutes (4 corrections per sequence, fused)")
+    rows = [(0.0, base, base_err)] + sorted((v["train"]["seconds"] / 60.0, *_share_and_error(v["after"]))
+                                            for v in variants
+                                            if v["correct_fuse"] == "on" and v["corrections_per_sequence"] == 4)
+    right.errorbar([r[0] for r in rows], [r[1] for r in rows], yerr=[r[2] for r in rows], fmt="o-", capsize=3)
+    right.set_xlabel("fine-tune wall time (min, 2 loaded cores)")
+    right.set_title("vs minutes (20 fused corrections)")
     for ax in (left, right):
         ax.grid(alpha=0.3)
+        ax.set_ylim(0, 40)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

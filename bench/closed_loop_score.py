@@ -29,21 +29,25 @@ from pipeline.run.accuracy import pose_errors  # noqa: E402
 from pipeline.run.inputs import list_frames  # noqa: E402
 
 
-def score_runs(pairs: list[tuple[str, str]]) -> dict:
-    """Pooled errors of every (run folder, sequence folder) pair (see the module docstring)."""
+def score_runs(pairs: list[tuple[str, str]], frames: tuple[int, int] | None = None) -> dict:
+    """Pooled errors of every (run folder, sequence folder) pair (see the module docstring); only frames
+    ``frames[0]..frames[1]`` (inclusive) when given."""
+    keep = (lambda index: True) if frames is None else (lambda index: frames[0] <= index <= frames[1])
     rot, t_cm, t_norm = [], [], []
     truth = predicted = 0
     for run, seq in pairs:
         poses = Path(run) / "poses.jsonl"
         if not poses.is_file():
             raise FileNotFoundError(f"{poses} not found: run `lapose run {seq} --out {run}` first")
-        refs = list_frames(str(seq))
+        refs = [ref for ref in list_frames(str(seq)) if keep(ref.index)]
         errors = pose_errors(read_poses(poses), refs)
         rot += list(errors["rot_deg"])
         t_cm += list(errors["t_cm"])
         t_norm += list(errors["t_norm"])
         predicted += errors["predicted"]
         for prefix in nd.read_list(nd.list_file(seq, "test")):
+            if not keep(int(Path(prefix).name)):
+                continue
             truth += len(nd.read_label(nd.image_files(str(Path(seq) / prefix))["label"])["class_ids"])
     rot, t_norm = np.asarray(rot), np.asarray(t_norm)
     hits = int(np.sum((rot <= 10.0) & (t_norm <= 0.2)))
@@ -65,15 +69,13 @@ def report(out: str) -> dict:
     result["labelled_instances"] = sum(n["reviewed_instances"] for n in notes)
     result["samples"] = sum(n["new_prefixes"] for n in notes)
     (folder / "result.json").write_text(json.dumps(result, indent=1) + "\n")
-    train = result["train"]
-    print(f"corrections: {result['corrections']} (labelling {result['labelled_instances']} instances in "
-          f"{result['samples']} frames); fine-tune: {train['steps']} steps, {train['seconds']} s")
-    for name in ("before", "after"):
-        r = result[name]
-        print(f"{name}: {100 * r['within_10deg_0.2d']:.1f} % of {r['true_instances']} held-out instances within "
-              f"10 deg and 0.2 d; medians {r['median_rot_deg']:.1f} deg, {r['median_t_cm']:.2f} cm")
-    print(f"closed loop: before {100 * result['before']['within_10deg_0.2d']:.1f}% "
-          f"after {100 * result['after']['within_10deg_0.2d']:.1f}%")
+    train, share = result["train"], {k: 100 * result[k]["within_10deg_0.2d"] for k in ("before", "after")}
+    lines = [f"corrections: {result['corrections']} (labelling {result['labelled_instances']} instances in "
+             f"{result['samples']} frames); fine-tune: {train['steps']} steps, {train['seconds']} s"]
+    lines += [f"{k}: {share[k]:.1f} % of {result[k]['true_instances']} held-out instances within 10 deg and 0.2 d; "
+              f"medians {result[k]['median_rot_deg']:.1f} deg, {result[k]['median_t_cm']:.2f} cm" for k in share]
+    lines.append(f"closed loop: before {share['before']:.1f}% after {share['after']:.1f}%")
+    print("\n".join(lines))
     return result
 
 
@@ -81,6 +83,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("pairs", nargs="*", metavar="RUN_DIR:SEQUENCE_DIR")
     p.add_argument("--label", default="", help="a name printed with the figures")
+    p.add_argument("--frames", default="", metavar="A-B", help="score only frames A..B of each sequence")
     p.add_argument("--report", metavar="OUT", default=None,
                    help="instead: summarise the run.sh run in OUT (writes OUT/result.json)")
     args = p.parse_args(argv)
@@ -95,7 +98,8 @@ def main(argv=None) -> int:
         if not sep:
             p.error(f"{text!r}: expected RUN_DIR:SEQUENCE_DIR")
         pairs.append((run, seq))
-    result = score_runs(pairs)
+    frames = tuple(int(v) for v in args.frames.split("-", 1)) if args.frames else None
+    result = score_runs(pairs, frames)
     if args.label:
         result = {"label": args.label, **result}
     print(json.dumps(result))

@@ -77,6 +77,17 @@ def match_truth(inst_json: dict, truths: list):
     return truths[max(scored)[1]]
 
 
+def parse_frames(text: str):
+    """``A-B`` -> (A, B) inclusive frame indices; empty -> None (every frame)."""
+    if not text:
+        return None
+    try:
+        lo, hi = (int(v) for v in text.split("-", 1))
+    except ValueError:
+        sys.exit(f"annotate: error: --frames {text!r}: expected A-B, e.g. 0-7")
+    return lo, hi
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--zip", required=True, help="the built extension (lapose addon build --out DIR)")
@@ -85,10 +96,13 @@ def main(argv=None) -> int:
     p.add_argument("--corrections", type=int, required=True, help="K: instances to correct, most uncertain first")
     p.add_argument("--samples", required=True, help="training-sample folder (NOCS layout; merged when it exists)")
     p.add_argument("--sequence", default="", help="sample prefix folder (default: the poses file's folder name)")
+    p.add_argument("--frames", default="", metavar="A-B",
+                   help="correct only instances of frames A..B (the rest of the sequence is held out); default all")
     p.add_argument("--blend", default=None, help="also save the corrected scene as this .blend")
     args = p.parse_args(argv)
     if args.corrections < 0:
         sys.exit("annotate: error: --corrections must be >= 0")
+    frames = parse_frames(args.frames)
 
     ext = install_from_zip(args.zip)
     bio = ext.blender_io
@@ -96,21 +110,19 @@ def main(argv=None) -> int:
     scene = bpy.context.scene
     truths = truth_by_frame(args.truth)
     cam = bio.lapose_camera(scene)
-    corrected, skipped = [], 0
-    while len(corrected) < args.corrections:
+    corrected, skipped, visits = [], 0, 0
+    while len(corrected) < args.corrections and visits <= len(scene.lapose.items):
         if bpy.ops.lapose.next_uncertain() != {"FINISHED"}:
             break   # every instance reviewed
+        visits += 1
         item = scene.lapose.items[scene.lapose.active_index]
+        if frames is not None and not frames[0] <= item.frame <= frames[1]:
+            continue   # a held-out frame: the queue moves on from here
         obj = bio.proxies(scene)[item.track_id]
         orig = bio.frames_data(obj)[item.frame]["orig"]
         gt = match_truth(orig, truths.get(item.frame, []))
-        if gt is None:   # a false detection: a person would leave it; mark it seen so the queue moves on
-            item.verified = False
-            item.corrected = False
+        if gt is None:   # a false detection: a person would leave it; the queue moves on from here
             skipped += 1
-            scene.lapose.review_started = True
-            if skipped > len(scene.lapose.items):
-                break
             continue
         R0, _, _ = bio.current_pose(obj, cam, item.frame)
         # The gizmo edit: the proxy's transform at the true pose (the category mesh's extent stays).

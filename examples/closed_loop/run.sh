@@ -4,6 +4,9 @@
 # re-run on held-out footage of the same domain, scored against the generator's labels.
 #
 # Usage: examples/closed_loop/run.sh [--quick] [OUT]        (default OUT: out/examples/closed_loop[_quick])
+#   full: 5 sequences to correct, 6 other sequences held out (seeds below);
+#   --quick: one 16-frame sequence, the first half corrected, the second half held out ("the rest of the
+#   footage"), per-frame corrections (fusion would carry a correction into the held-out frames)
 # Environment (defaults in brackets; full / --quick):
 #   LOOP_DATA   where the sequences are rendered [OUT/data]; rendering resumes, so a second run reuses them
 #   K_PER_SEQ   instances corrected per correction sequence, most uncertain first [4 / 12]
@@ -35,11 +38,14 @@ DATA=${LOOP_DATA:-$OUT/data}
 REPLAY=${REPLAY:-}
 REPLAY_MIX=${REPLAY_MIX:-1}
 if [ $QUICK = 1 ]; then
-  CORRECT_SEEDS=(101); HELDOUT_SEEDS=(201); FRAMES=${FRAMES:-8}; OBJECTS=${OBJECTS:-3}
-  K_PER_SEQ=${K_PER_SEQ:-12}; STEPS=${STEPS:-60}; TIME_MIN=${TIME_MIN:-3}; BATCH=${BATCH:-8}
-  REPLAY_IMAGES=${REPLAY_IMAGES:-8}
+  CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
+  FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
+  CORRECT_FRAMES="0-$((HALF - 1))"; HELDOUT_FRAMES="$HALF-$((FRAMES - 1))"
+  K_PER_SEQ=${K_PER_SEQ:-12}; STEPS=${STEPS:-60}; TIME_MIN=${TIME_MIN:-2}; BATCH=${BATCH:-8}
+  REPLAY_IMAGES=${REPLAY_IMAGES:-0}
 else
-  CORRECT_SEEDS=(101 102 103 104 105); HELDOUT_SEEDS=(201 202 203 204 205 206); FRAMES=${FRAMES:-12}; OBJECTS=${OBJECTS:-4}
+  CORRECT_SEEDS=(101 102 103 104 105); HELDOUT_SEEDS=(201 202 203 204 205 206); CORRECT_SET=correct; HELDOUT_SET=heldout
+  FRAMES=${FRAMES:-12}; OBJECTS=${OBJECTS:-4}; CORRECT_FRAMES=""; HELDOUT_FRAMES=""
   K_PER_SEQ=${K_PER_SEQ:-4}; STEPS=${STEPS:-600}; TIME_MIN=${TIME_MIN:-15}; BATCH=${BATCH:-16}
   REPLAY_IMAGES=${REPLAY_IMAGES:-64}
 fi
@@ -58,9 +64,9 @@ render() {  # render SET SEED
     --path handheld --sweep 90 --quality fast --workers 1 --no-progress > "$dir.render.json"
 }
 log "rendering ${#CORRECT_SEEDS[@]} sequence(s) to correct and ${#HELDOUT_SEEDS[@]} held out ($FRAMES frames, $OBJECTS objects)"
-mkdir -p "$DATA/correct" "$DATA/heldout"
-for s in "${CORRECT_SEEDS[@]}"; do render correct "$s"; done
-for s in "${HELDOUT_SEEDS[@]}"; do render heldout "$s"; done
+mkdir -p "$DATA/$CORRECT_SET" "$DATA/$HELDOUT_SET"
+for s in "${CORRECT_SEEDS[@]}"; do render "$CORRECT_SET" "$s"; done
+for s in "${HELDOUT_SEEDS[@]}"; do render "$HELDOUT_SET" "$s"; done
 
 # 2. The model's poses on all of it (ground-truth masks: the pose network is what is fine-tuned).  The base
 #    model's runs are kept under DATA/poses/<its sha256> and reused by later runs of this script.
@@ -73,8 +79,10 @@ posed() {  # posed CKPT RUN_FOLDER SET SEED FUSE
 }
 BEFORE="$DATA/poses/$(sha256sum "$BASE" | cut -c1-16)"
 log "lapose run with $BASE (cached in $BEFORE)"
-for s in "${CORRECT_SEEDS[@]}"; do posed "$BASE" "$BEFORE/correct-fuse-$CORRECT_FUSE/seq$s" correct "$s" "$CORRECT_FUSE"; done
-for s in "${HELDOUT_SEEDS[@]}"; do posed "$BASE" "$BEFORE/heldout/seq$s" heldout "$s" off; done
+for s in "${CORRECT_SEEDS[@]}"; do
+  posed "$BASE" "$BEFORE/$CORRECT_SET-fuse-$CORRECT_FUSE/seq$s" "$CORRECT_SET" "$s" "$CORRECT_FUSE"
+done
+for s in "${HELDOUT_SEEDS[@]}"; do posed "$BASE" "$BEFORE/$HELDOUT_SET-fuse-off/seq$s" "$HELDOUT_SET" "$s" off; done
 
 # 3. The scripted annotator: the add-on from its zip, most uncertain first, K corrections per sequence.
 "$LAPOSE" addon build --out "$OUT/addon" > /dev/null
@@ -82,9 +90,10 @@ ZIP=$(ls "$OUT"/addon/lapose_studio-*.zip)
 log "annotating: $K_PER_SEQ correction(s) per sequence"
 : > "$OUT/annotations.jsonl"
 for s in "${CORRECT_SEEDS[@]}"; do
-  nice -n 5 "$PYTHON" examples/closed_loop/annotate.py --zip "$ZIP" --poses "$BEFORE/correct-fuse-$CORRECT_FUSE/seq$s/poses.jsonl" \
-    --truth "$DATA/correct/seq$s/poses_gt.jsonl" --corrections "$K_PER_SEQ" --samples "$OUT/samples" \
-    --sequence "seq$s" | tail -n 1 >> "$OUT/annotations.jsonl"
+  nice -n 5 "$PYTHON" examples/closed_loop/annotate.py --zip "$ZIP" \
+    --poses "$BEFORE/$CORRECT_SET-fuse-$CORRECT_FUSE/seq$s/poses.jsonl" --truth "$DATA/$CORRECT_SET/seq$s/poses_gt.jsonl" \
+    --corrections "$K_PER_SEQ" --frames "$CORRECT_FRAMES" --samples "$OUT/samples" --sequence "seq$s" \
+    | tail -n 1 >> "$OUT/annotations.jsonl"
 done
 
 # 4. Fine-tune from the base model on the exported samples plus replay of the original training data.
@@ -104,8 +113,9 @@ nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples
 
 # 5. Held-out footage again, with the fine-tuned model; score both.
 log "lapose run with the fine-tuned model"
-for s in "${HELDOUT_SEEDS[@]}"; do posed "$OUT/train/model.pt" "$OUT/after/heldout/seq$s" heldout "$s" off; done
-pairs() { for s in "${HELDOUT_SEEDS[@]}"; do echo "$1/heldout/seq$s:$DATA/heldout/seq$s"; done; }
-"$PYTHON" bench/closed_loop_score.py $(pairs "$BEFORE") --label before > "$OUT/score_before.json"
-"$PYTHON" bench/closed_loop_score.py $(pairs "$OUT/after") --label after > "$OUT/score_after.json"
+for s in "${HELDOUT_SEEDS[@]}"; do posed "$OUT/train/model.pt" "$OUT/after/seq$s" "$HELDOUT_SET" "$s" off; done
+pairs() { for s in "${HELDOUT_SEEDS[@]}"; do echo "$1/seq$s:$DATA/$HELDOUT_SET/seq$s"; done; }
+"$PYTHON" bench/closed_loop_score.py $(pairs "$BEFORE/$HELDOUT_SET-fuse-off") --frames "$HELDOUT_FRAMES" --label before \
+  > "$OUT/score_before.json"
+"$PYTHON" bench/closed_loop_score.py $(pairs "$OUT/after") --frames "$HELDOUT_FRAMES" --label after > "$OUT/score_after.json"
 "$PYTHON" bench/closed_loop_score.py --report "$OUT"   # writes OUT/result.json; last line: closed loop: ...

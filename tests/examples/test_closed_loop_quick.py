@@ -1,4 +1,4 @@
-"""examples/closed_loop/run.sh --quick, plumbing only: tiny renders, an untrained tiny model, 2 fine-tune steps.
+"""examples/closed_loop/run.sh --quick, plumbing only: a tiny 2-frame render, an untrained tiny model, 2 steps.
 
 Every stage runs for real (render, `lapose run`, the scripted annotator in headless Blender with
 the add-on installed from its zip, export, `lapose train --init`, re-run, scoring); the figures
@@ -29,7 +29,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     out = tmp_path / "loop"
     env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": base, "PRESET": "tiny",
            "SCALE": "", "LOOP_DATA": str(tmp_path / "data"), "FRAMES": "2", "OBJECTS": "2",
-           "INTRINSICS": "200,200,96,72,192,144", "CORRECT_FUSE": "off", "K_PER_SEQ": "3", "STEPS": "2",
+           "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "3", "STEPS": "2",
            "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny")}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
@@ -42,6 +42,9 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     assert notes[0]["reviewed_instances"] == result["corrections"]   # per frame: one correction, one instance
     assert result["train"]["steps"] == 2 and (out / "train" / "model.pt").is_file()
     assert result["before"]["true_instances"] == result["after"]["true_instances"] >= 1
+    # Corrections only in the first half (frame 0); the held-out second half (frame 1) is what is scored.
+    assert all(c["frame"] == 0 for n in notes for c in n["corrected"])
+    assert all(int(p.rsplit("/", 1)[1]) == 0 for p in (out / "samples" / "train_list.txt").read_text().split())
     assert hashlib.sha256(Path(base).read_bytes()).hexdigest() == digest     # the base model is only read
     # A second run into the same OUT is refused before any work (the first run's model stays).
     again = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
