@@ -53,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     from lapose.model.inference import PoseEstimator, write_random_checkpoint
     from pipeline.run.detections import load_gt_detections
     from pipeline.run.inputs import FrameReader, list_frames
-    from pipeline.run.runner import DEFAULT_POSE_CHECKPOINTS, RunConfig, prepare_run, run_pipeline
+    from pipeline.run.config import RunConfig
+    from pipeline.run.models import DEFAULT_POSE_CHECKPOINTS
+    from pipeline.run.runner import prepare_run, run_pipeline
 
     torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory(prefix="lapose-bench-")

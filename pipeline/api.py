@@ -38,19 +38,19 @@ def load_estimator(ckpt: str | os.PathLike | None = None, scale_ckpt: str | os.P
     ``ckpt`` None means the bundled model (``models/lapose_default.pt`` …, the same files
     ``lapose run`` looks for, together with its bundled scale net); without one a ``ValueError``
     says so.  ``device``: ``"auto"`` (a visible CUDA GPU, else the CPU), ``"cpu"`` or ``"cuda[:N]"``.  Delegates to
-    :func:`pipeline.run.runner.resolve_checkpoint` and :func:`pipeline.run.runner.load_estimator`.
+    :func:`pipeline.run.models.resolve_checkpoint` and :func:`pipeline.run.models.load_estimator`.
     """
-    from pipeline.run import runner
+    from pipeline.run import models
 
     bundled = ckpt is None
-    path = runner.resolve_checkpoint(None if bundled else os.fspath(ckpt), runner.DEFAULT_POSE_CHECKPOINTS,
+    path = models.resolve_checkpoint(None if bundled else os.fspath(ckpt), models.DEFAULT_POSE_CHECKPOINTS,
                                      "pose", "pass ckpt= (a checkpoint from `lapose train`)")
     scale = None if scale_ckpt is None else os.fspath(scale_ckpt)
     if scale is not None and not os.path.isfile(scale):
         raise FileNotFoundError(f"scale checkpoint {scale!r} does not exist")
     if scale is None and bundled:  # the bundled pose model goes with its bundled scale net, as in `lapose run`
-        scale = next((str(p) for p in runner.DEFAULT_SCALE_CHECKPOINTS if p.is_file()), None)
-    return runner.load_estimator(path, scale, device, batch_size)
+        scale = models.bundled_scale_checkpoint()
+    return models.load_estimator(path, scale, device, batch_size)
 
 
 def estimate_poses(image_rgb: "np.ndarray", intrinsics: "Intrinsics | np.ndarray",

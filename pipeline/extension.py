@@ -135,6 +135,11 @@ def write_proxy_meshes(path: Path) -> bool:
 def stage_extension(out: Path) -> tuple[Path, str]:
     """Assemble the extension source folder under ``out``; returns (folder, proxy mesh origin)."""
     root = repo_root()
+    package = root / "lapose"
+    missing = [rel for rel in VENDORED if not (package / rel).exists()]
+    if missing:  # the add-on imports every one of them: a build without one would break in Blender
+        raise UserError(f"the add-on's shared core file(s) {', '.join(missing)} are missing under {package}; "
+                        "restore them, or remove them from VENDORED in pipeline/extension.py")
     staging = out / EXTENSION_DIR
     if staging.exists():
         if not (staging / STAGING_MARKER).exists():
@@ -147,12 +152,7 @@ def stage_extension(out: Path) -> tuple[Path, str]:
             continue
         _copy(path, staging / path.name)
     shutil.copy2(root / "blender_manifest.toml", staging / "blender_manifest.toml")
-    package = root / "lapose"
     vendor = staging / VENDOR_DIR
-    missing = [rel for rel in VENDORED if not (package / rel).exists()]
-    if missing:  # the add-on imports every one of them: a build without one would break in Blender
-        raise UserError(f"the add-on's shared core file(s) {', '.join(missing)} are missing under {package}; "
-                        "restore them, or remove them from VENDORED in pipeline/extension.py")
     for rel in VENDORED:
         _copy(package / rel, vendor / rel)
     (vendor / "__init__.py").write_text(

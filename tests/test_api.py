@@ -116,13 +116,13 @@ def _check_estimate_poses(est, Intrinsics, Detection, PoseEstimator):
 
 
 def test_load_estimator_errors(tmp_path):
-    from pipeline.run.runner import DEFAULT_POSE_CHECKPOINTS
+    from pipeline.run.models import DEFAULT_POSE_CHECKPOINTS
 
     if not any(p.is_file() for p in DEFAULT_POSE_CHECKPOINTS):
         with pytest.raises(ValueError, match="no pose checkpoint given and no bundled one"):
             api.load_estimator()
     else:  # the bundled model comes with its bundled scale net, as in `lapose run`
-        from pipeline.run.runner import DEFAULT_SCALE_CHECKPOINTS
+        from pipeline.run.models import DEFAULT_SCALE_CHECKPOINTS
 
         if any(p.is_file() for p in DEFAULT_SCALE_CHECKPOINTS):
             assert api.load_estimator().scale_net is not None

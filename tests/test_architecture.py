@@ -6,8 +6,9 @@
 * no import cycle between modules, nor between sub-packages (``lapose.model``, ``pipeline.run``, …);
 * argparse only in the command line (``pipeline/cli``);
 * imports sit at module top, except those of the heavy modules (torch & co, Blender, Ray, …)
-  and of project modules that load one of them at import time: the CLI imports them in the
-  command that needs them so that ``lapose --help`` does not wait for torch (docs/architecture.md).
+  and of project modules that load one of them at import time; and the command line
+  (``pipeline/cli``) imports each command's implementation inside the command, so that building
+  the parser (every ``lapose`` start, ``lapose --help``) loads no numpy (docs/architecture.md).
 
 Every import counts, also the ones inside functions.
 """
@@ -228,7 +229,7 @@ def test_imports_sit_at_module_top_unless_heavy():
     add-on vendors, what Blender's Python lacks (cv2, jsonschema: only the pipeline calls those parts)."""
     heavy, vendored, stdlib = _heavy_modules(), _vendored_modules(), set(sys.stdlib_module_names)
     lazy = [f"{i.where}: {i.target}" for i in IMPORTS if not i.top and _root(i.target) not in HEAVY
-            and i.target not in heavy and i.target != "__future__" and i.source not in LIGHT_BY_CONTRACT
+            and i.target not in heavy and i.target != "__future__" and i.source not in LIGHT_BY_CONTRACT and not i.source.startswith("pipeline.cli")
             and i.source not in NOT_YET_HOISTED
             and not (i.source in vendored and _root(i.target) not in stdlib | BLENDER_MODULES | {"lapose"})]
     assert lazy == []
@@ -251,3 +252,14 @@ def test_the_command_line_loads_no_heavy_module_at_start():
         todo += [i.target for i in IMPORTS if i.source == module and i.top and i.target in MODULES]
     assert sorted(reachable & heavy) == []
     assert not [i for i in IMPORTS if i.source in reachable and i.top and not i.type_only and _root(i.target) in HEAVY]
+
+
+def test_building_the_parser_loads_no_numpy():
+    """``lapose --help`` and every command's start: the sub-commands register without their implementations."""
+    import subprocess
+
+    code = ("import sys; from pipeline.cli.main import build_parser; build_parser(); "
+            "print(sorted(m for m in ('numpy', 'cv2', 'torch', 'bpy', 'pipeline.run.runner', 'lapose.formats.poses') "
+            "if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert proc.stdout.strip() == "[]"

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import logging
 
-from pipeline.run.runner import Estimator, InstanceDetector, PreparedRun, load_detector, load_estimator, run_pipeline
+from pipeline.run.models import Estimator, InstanceDetector, load_detector, load_estimator
+from pipeline.run.runner import PreparedRun, run_pipeline
 
 from .jobs import BatchReport, SequenceJob
 

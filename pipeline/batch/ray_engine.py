@@ -27,10 +27,11 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.run.inputs import FrameReader
-from pipeline.run.runner import (OpenRun, PreparedRun, Progress, RunConfig, _process_chunk, finish_run,
-                                 load_detector, load_estimator, open_run, prepare_run)
 from lapose.formats.poses import ModelInfo
+from pipeline.run.config import RunConfig
+from pipeline.run.inputs import FrameReader
+from pipeline.run.models import load_detector, load_estimator
+from pipeline.run.runner import OpenRun, PreparedRun, Progress, _process_chunk, finish_run, open_run, prepare_run
 
 from .jobs import BatchConfig, BatchReport, SequenceJob
 

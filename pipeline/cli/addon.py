@@ -1,10 +1,14 @@
 """``lapose addon build`` and ``lapose addon scene``: the command line of :mod:`pipeline.extension`."""
 from __future__ import annotations
 
-from pipeline.extension import build_extension, write_preview_scene
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
 
 
 def _cmd_scene(args) -> int:
+    from pipeline.extension import write_preview_scene
+
     result = write_preview_scene(args.poses, args.blend, args.proxy, args.preview, args.video, args.samples)
     print(f"scene: {result['blend']} ({result['frames']} frames, {result['tracks']} tracks)")
     for key in ("preview", "video"):
@@ -14,6 +18,8 @@ def _cmd_scene(args) -> int:
 
 
 def _cmd_build(args) -> int:
+    from pipeline.extension import build_extension
+
     result = build_extension(args.out, validate=not args.no_validate)
     print(f"staging: {result.staging}")
     print(f"proxy meshes: {result.proxy_meshes}")

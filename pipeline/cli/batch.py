@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import argparse
 
-from pipeline.batch import BatchConfig, run_batch
-from pipeline.batch.jobs import BATCH_OPTIONS, PER_SEQUENCE_OPTIONS
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
 from pipeline.cli.run import _set_threads, _setup_logging, add_run_options
-from pipeline.run.config import RUN_OPTIONS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,11 +37,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def batch_config_from_args(args: argparse.Namespace) -> BatchConfig:
     """The :class:`pipeline.batch.BatchConfig` of parsed ``lapose batch`` arguments (ValueError on bad ones)."""
+    from pipeline.batch import BatchConfig
+    from pipeline.batch.jobs import BATCH_OPTIONS, PER_SEQUENCE_OPTIONS
+    from pipeline.run.config import RUN_OPTIONS
+
     names = [n for n in (*BATCH_OPTIONS, *RUN_OPTIONS) if n not in PER_SEQUENCE_OPTIONS]
     return BatchConfig.from_options(args.sequences, args.out, **{n: getattr(args, n) for n in names})
 
 
 def batch_command(args: argparse.Namespace) -> int:
+    from pipeline.batch import run_batch
+
     _setup_logging()
     if args.engine == "local":
         _set_threads(args.threads)

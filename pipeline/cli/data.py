@@ -8,13 +8,15 @@ import argparse
 import json
 import os
 
-from lapose.categories import CATEGORIES, category
-from lapose.formats import nocs_dataset
-from pipeline.synth.prepare import prepare_dataset
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
 
 
 def parse_intrinsics(text: str):
     """--intrinsics → Intrinsics (:func:`lapose.formats.nocs_dataset.parse_intrinsics`; the error names the option)."""
+    from lapose.formats import nocs_dataset
+
     try:
         return nocs_dataset.parse_intrinsics(text)
     except ValueError as exc:
@@ -133,6 +135,8 @@ def _list_images(folder: str | None) -> tuple[str, ...]:
 
 
 def run_generate(args) -> int:
+    from lapose.categories import CATEGORIES, category
+
     from pipeline.synth.generate import GenerateConfig, generate
     from pipeline.synth.scene import SceneConfig
 
@@ -155,6 +159,8 @@ def run_generate(args) -> int:
 
 
 def run_sequence(args) -> int:
+    from lapose.categories import CATEGORIES, category
+
     from pipeline.synth.scene import SceneConfig
     from pipeline.synth.sequence import SEQUENCE_VIEW, SequenceConfig, render_sequence
 
@@ -172,6 +178,8 @@ def run_sequence(args) -> int:
 
 
 def run_prepare(args) -> int:
+    from pipeline.synth.prepare import prepare_dataset
+
     intrinsics = parse_intrinsics(args.intrinsics) if args.intrinsics else None
     summary = prepare_dataset(args.data, split=args.split, overwrite=args.overwrite, progress=not args.no_progress,
                               intrinsics=intrinsics)

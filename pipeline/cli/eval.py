@@ -5,8 +5,9 @@ import argparse
 import json
 from pathlib import Path
 
-from lapose.evaluation.eval_model import EvalConfig, evaluate_model
-from lapose.evaluation.metrics import format_table
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
 from pipeline.cli.train import parse_frame_size
 
 
@@ -38,6 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args) -> int:
+    from lapose.evaluation.eval_model import EvalConfig, evaluate_model
+    from lapose.evaluation.metrics import format_table
+
     if args.threads:
         import torch
 

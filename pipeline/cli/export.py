@@ -8,10 +8,19 @@ from __future__ import annotations
 
 import argparse
 
-from pipeline.extension import FORMAT_SUFFIXES, export_for_ar
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
+
+
+#: The formats of :data:`pipeline.extension.FORMAT_SUFFIXES`, spelt out so that the parser needs no
+#: pipeline import (tests/pipeline/test_extension.py checks they agree).
+AR_FORMATS = ("usdz", "glb")
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
+    from pipeline.extension import export_for_ar
+
     path = export_for_ar(args.poses, args.out, args.format, args.proxy, args.overwrite)
     print(f"lapose export: wrote {path}")
     return 0
@@ -25,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("poses", metavar="POSES_OR_WORLD",
                    help="poses.jsonl written by `lapose run` (or by the add-on's export); with its world.json "
                         "beside it (sequence fusion), or given instead, the fused scene is exported")
-    p.add_argument("--format", choices=tuple(FORMAT_SUFFIXES), help="usdz or glb (default: from --out's suffix)")
+    p.add_argument("--format", choices=AR_FORMATS, help="usdz or glb (default: from --out's suffix)")
     p.add_argument("--out", required=True, help="output file (.usdz or .glb); its folder must exist")
     p.add_argument("--proxy", choices=("BOX", "MESH"), default="BOX",
                    help="proxy shape: a box of the object's size, or the category mesh stretched to it")

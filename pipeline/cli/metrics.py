@@ -5,9 +5,9 @@ import argparse
 import sys
 import time
 
-from lapose.evaluation.metrics import LAPOSE, MetricsConfig, evaluate_and_write, format_table
-from lapose.formats.atomic import check_output_folder
-from lapose.formats.nocs_results import convention_warnings, read_results
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -28,6 +28,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lapose.evaluation.metrics import LAPOSE, MetricsConfig, evaluate_and_write, format_table
+    from lapose.formats.atomic import check_output_folder
+    from lapose.formats.nocs_results import convention_warnings, read_results
+
     start = time.perf_counter()
     check_output_folder(args.out, "--out")
     records = read_results(args.results)

@@ -9,16 +9,17 @@ import sys
 from pathlib import Path
 
 from lapose.device import DEFAULT_DEVICE
-from pipeline.extension import write_run_blend
-from pipeline.detector.evaluate import DEFAULT_MIN_SCORE, DetectorEvalConfig, format_report, run_detector_eval
-from pipeline.detector.train import DetectorTrainConfig, train_detector
-from pipeline.run.add_object import AddObjectConfig, add_object
-from pipeline.run import runner
-from pipeline.run.config import RUN_OPTIONS, RunConfig
-from pipeline.run.runner import run_pipeline
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
 
 SAMPLE_SEQUENCE = Path(__file__).resolve().parents[2] / "examples" / "sample_sequence"
 SAMPLE_OUT = "out/sample_run"
+#: `lapose run` without INPUT where the sample is not installed (a wheel ships the models, not examples/).
+SAMPLE_MISSING = ("no INPUT given, and the bundled sample sequence is not installed here ({path} does not exist: "
+                  "`pip install` ships the models but not examples/); give the frames (a folder, a video or a quoted "
+                  "glob) and --out, e.g. `lapose run FRAMES --out OUT`, or run the sample from a LaPose Studio "
+                  "checkout: `lapose run CHECKOUT/examples/sample_sequence --out out/sample_run`")
 DEVICE_HELP = "torch device: auto (a visible CUDA GPU, else the CPU; default), cpu or cuda[:N]"
 SAMPLE_HELP = (f"With no INPUT it runs on the bundled sample sequence and writes to {SAMPLE_OUT}/ "
                "(poses, overlay video, AR-preview .blend).")
@@ -171,6 +172,8 @@ def _setup_logging() -> None:
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """The RunConfig of parsed ``lapose run`` / ``lapose batch`` arguments (``run_pipeline`` validates it)."""
+    from pipeline.run.config import RUN_OPTIONS, RunConfig
+
     return RunConfig.from_options(args.input, args.out, **{name: getattr(args, name) for name in RUN_OPTIONS})
 
 
@@ -184,19 +187,23 @@ def _set_threads(threads: int | None) -> None:
 
 
 def run_command(args: argparse.Namespace) -> int:
+    from pipeline.extension import write_run_blend
+    from pipeline.run import models
+    from pipeline.run.runner import run_pipeline
+
     _setup_logging()
     _set_threads(args.threads)
     sample = args.input is None or Path(args.input).resolve() == SAMPLE_SEQUENCE
     if sample:
         # The README demo: `lapose run` (or `make demo`) on the bundled sample, repeatable.
         if not SAMPLE_SEQUENCE.is_dir():
-            raise ValueError(f"no INPUT given and the bundled sample {SAMPLE_SEQUENCE} is missing")
+            raise ValueError(SAMPLE_MISSING.format(path=SAMPLE_SEQUENCE))
         args.input = str(SAMPLE_SEQUENCE)
         args.out = args.out or SAMPLE_OUT
         args.blend = True
 
         if not (args.detections or args.detector or args.gt_masks) and \
-                not any(p.is_file() for p in runner.DEFAULT_DETECTOR_CHECKPOINTS):
+                not any(p.is_file() for p in models.DEFAULT_DETECTOR_CHECKPOINTS):
             logging.getLogger("lapose.run").info("no bundled detector: using the sample's ground-truth masks")
             args.gt_masks = True
         if os.path.normpath(args.out) == os.path.normpath(SAMPLE_OUT) and \
@@ -217,6 +224,8 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def train_detector_command(args: argparse.Namespace) -> int:
+    from pipeline.detector.train import DetectorTrainConfig, train_detector
+
     _setup_logging()
     _set_threads(args.threads)
     cfg = DetectorTrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size,
@@ -229,6 +238,8 @@ def train_detector_command(args: argparse.Namespace) -> int:
 
 
 def eval_detector_command(args: argparse.Namespace) -> int:
+    from pipeline.detector.evaluate import DEFAULT_MIN_SCORE, DetectorEvalConfig, format_report, run_detector_eval
+
     _set_threads(args.threads)
     cfg = DetectorEvalConfig(ckpt=args.ckpt, data=args.data, out=args.out,
                              min_score=DEFAULT_MIN_SCORE if args.min_score is None else args.min_score,
@@ -252,6 +263,8 @@ def parse_box(text: str) -> tuple[float, float, float, float]:
 
 
 def add_object_command(args: argparse.Namespace) -> int:
+    from pipeline.run.add_object import AddObjectConfig, add_object
+
     _setup_logging()
     _set_threads(args.threads)
     cfg = AddObjectConfig(poses=args.poses, frame=args.frame, box=parse_box(args.box), category=args.category,

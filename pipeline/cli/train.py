@@ -4,7 +4,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from lapose.data.dataset import SourceSpec
+# The commands' implementations are imported inside the command functions, so that building the
+# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
+# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
 
 
 def parse_mix(text: str | None, n_sources: int) -> list[float]:
@@ -101,6 +103,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _config(args):
+    from lapose.data.dataset import SourceSpec
+
     from lapose.training import OptimConfig, TrainConfig
 
     if args.threads:

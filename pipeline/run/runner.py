@@ -40,9 +40,10 @@ from lapose.formats.poses import FramePoses, ModelInfo, PoseFormatError, PoseIns
 from . import exports, fusion, overlays
 from .camera import CameraModel, check_size, resolve_camera
 from .config import RunConfig
+from . import models
+from .models import Estimator, InstanceDetector, bundled_scale_checkpoint, load_detector, load_estimator, resolve_checkpoint
 from lapose.formats.world import WORLD_FILE, write_world
 from lapose.fusion import FusionConfig
-from pipeline.detector import Detector
 
 from .detections import DetectionSet, InstanceDetection, load_detections, load_gt_detections
 from .inputs import (MAX_FRAME_PIXELS, FrameReader, FrameReadError, FrameRef, frame_key, frame_size, list_frames,
@@ -55,35 +56,10 @@ from .tracking import TrackerConfig, TrackInput, merge_duplicates, track_objects
 
 LOG = logging.getLogger("lapose.run")
 
-#: Where ``lapose run`` looks for the bundled models when --ckpt / --detector are not given.
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_POSE_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "lapose_default.pt",
-                                              REPO_ROOT / "models" / "default.pt")
-DEFAULT_DETECTOR_CHECKPOINTS: tuple[Path, ...] = (REPO_ROOT / "models" / "detector_default.pt",)
-#: Scale nets looked for beside the bundled pose checkpoint when --scale-ckpt is not given.
-DEFAULT_SCALE_CHECKPOINTS: tuple[Path, ...] = tuple(REPO_ROOT / "models" / name for name in (
-    "lapose_default_scale.pt", "scale_default.pt", "scale.pt", "lapose_scale_default.pt"))
-
 DETECTIONS_HELP = ("give --detections FILE (COCO instance JSON with masks, or a NOCS/DualPoseNet results pkl "
                    "or folder of them), --gt-masks (generated sequences), or --detector CKPT (train one with "
                    "`lapose train-detector --data DIR "
                    "--out DIR`)")
-
-
-# ---------------------------------------------------------------------------- interfaces
-class Estimator(Protocol):
-    """What the runner needs of ``lapose.model.inference.PoseEstimator``."""
-
-    model_id: str
-    version: str
-
-    def predict(self, frames: Sequence[tuple[np.ndarray, Any, list]]) -> list[list[Any]]: ...
-
-
-class InstanceDetector(Protocol):
-    """What the runner needs of ``pipeline.detector.Detector``."""
-
-    def detect(self, images: Sequence[np.ndarray]) -> list[list[InstanceDetection]]: ...
 
 
 @dataclass
@@ -317,49 +293,6 @@ def planned_outputs(cfg: RunConfig, frames: list[FrameRef]) -> list[str]:
     return sorted(set(paths))
 
 
-def resolve_checkpoint(path: str | None, defaults: tuple[Path, ...], what: str, help_text: str) -> str:
-    """The checkpoint to use: ``path`` (must exist) or the first bundled default that exists."""
-    if path is not None:
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"{what} checkpoint {path!r} does not exist")
-        return path
-    for candidate in defaults:
-        if candidate.is_file():
-            return str(candidate)
-    raise ValueError(f"no {what} checkpoint given and no bundled one found "
-                     f"({', '.join(str(p) for p in defaults)}); {help_text}")
-
-
-def load_estimator(checkpoint: str, scale_checkpoint: str | None, device: str, batch_size: int) -> Estimator:
-    """``PoseEstimator.from_checkpoint`` with a clear error for a wrong or corrupt file."""
-    from lapose.model.inference import PoseEstimator
-
-    try:
-        return PoseEstimator.from_checkpoint(checkpoint, scale_checkpoint=scale_checkpoint, device=device,
-                                             batch_size=batch_size)
-    except (FileNotFoundError, ValueError) as exc:
-        raise ValueError(f"cannot use pose checkpoint {checkpoint!r}: {exc}") from exc
-    except Exception as exc:  # torch.load / state-dict errors on a file that is not a LaPose checkpoint
-        raise ValueError(f"cannot use pose checkpoint {checkpoint!r}: not a LaPose checkpoint "
-                         f"({type(exc).__name__}: {str(exc)[:200]})") from exc
-
-
-def load_detector(checkpoint: str, device: str, min_score: float = 0.0) -> InstanceDetector:
-    """The built-in detector; candidates below ``min_score`` are dropped inside it (fewer full-size masks).
-
-    Pass the least score the run uses (:func:`candidate_floor`).  Greedy NMS decides a box
-    only from higher-scored ones, so dropping low scores early changes nothing above it.
-    """
-    try:
-        return Detector.from_checkpoint(checkpoint, device=device,
-                                        score_threshold=max(Detector.score_threshold, float(min_score)))
-    except (FileNotFoundError, ValueError) as exc:
-        raise ValueError(f"cannot use detector checkpoint {checkpoint!r}: {exc}") from exc
-    except Exception as exc:
-        raise ValueError(f"cannot use detector checkpoint {checkpoint!r}: not a lapose detector checkpoint "
-                         f"({type(exc).__name__}: {str(exc)[:200]})") from exc
-
-
 def _to_model_detection(det: InstanceDetection):
     from lapose.model.inference import Detection
 
@@ -431,14 +364,14 @@ def prepare_run(cfg: RunConfig) -> PreparedRun:
             raise ValueError(f"detections {cfg.detections!r} hold no instance of the six categories "
                              f"({', '.join(CATEGORIES)}) for any input frame")
     else:
-        detector_ckpt = resolve_checkpoint(cfg.detector, DEFAULT_DETECTOR_CHECKPOINTS, "detector", DETECTIONS_HELP)
-    checkpoint = resolve_checkpoint(cfg.checkpoint, DEFAULT_POSE_CHECKPOINTS, "pose",
+        detector_ckpt = resolve_checkpoint(cfg.detector, models.DEFAULT_DETECTOR_CHECKPOINTS, "detector", DETECTIONS_HELP)
+    checkpoint = resolve_checkpoint(cfg.checkpoint, models.DEFAULT_POSE_CHECKPOINTS, "pose",
                                     "give one with --ckpt CKPT (see docs/pipeline.md)")
     scale_checkpoint = cfg.scale_checkpoint
     if scale_checkpoint is not None and not os.path.isfile(scale_checkpoint):
         raise FileNotFoundError(f"scale checkpoint {scale_checkpoint!r} does not exist")
     if scale_checkpoint is None and cfg.checkpoint is None:  # the bundled model: use its bundled scale net
-        scale_checkpoint = next((str(p) for p in DEFAULT_SCALE_CHECKPOINTS if p.is_file()), None)
+        scale_checkpoint = bundled_scale_checkpoint()
     inference = {
         "input": os.path.abspath(cfg.input) if "*" not in cfg.input else cfg.input,
         "camera": camera.to_dict(),

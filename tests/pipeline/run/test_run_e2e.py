@@ -142,7 +142,7 @@ def test_resume_after_kill_matches_uninterrupted_run(tmp_path, seq_factory, tiny
 @pytest.mark.parametrize("case", ["empty", "missing", "bad_ckpt", "scale_as_pose", "category", "bad_dets",
                                   "no_detector", "no_camera", "size_mismatch"])
 def test_bad_input_fails_before_work(tmp_path, sequence, tiny_checkpoint, case, capsys, monkeypatch):
-    from pipeline.run import runner
+    from pipeline.run import models
 
     out = tmp_path / "out"
     args = _args(sequence, out, tiny_checkpoint)
@@ -167,7 +167,7 @@ def test_bad_input_fails_before_work(tmp_path, sequence, tiny_checkpoint, case, 
         (tmp_path / "bad.json").write_text("{oops")
         args[args.index("--detections") + 1] = str(tmp_path / "bad.json")
     elif case == "no_detector":
-        monkeypatch.setattr(runner, "DEFAULT_DETECTOR_CHECKPOINTS", ())
+        monkeypatch.setattr(models, "DEFAULT_DETECTOR_CHECKPOINTS", ())
         i = args.index("--detections")
         del args[i:i + 2]
     elif case == "no_camera":

@@ -16,7 +16,7 @@ from pipeline.cli.main import main
 from lapose.formats.poses import read_poses
 from pipeline.run.accuracy import pose_errors, summarise
 from pipeline.run.inputs import list_frames
-from pipeline.run.runner import DEFAULT_POSE_CHECKPOINTS
+from pipeline.run.models import DEFAULT_POSE_CHECKPOINTS
 
 SAMPLE = Path(__file__).resolve().parents[3] / "examples" / "sample_sequence"
 DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
