@@ -158,10 +158,14 @@ class GeometrySizeHead(nn.Module):
     backbone's globally max-pooled features carry little shape information (the official size
     head collapsed to the class mean, per-class correlation with the true size/d −0.15..0.16),
     while the NOCS maps span the object's extents in units of its diagonal, i.e. size/d itself.
-    Three stride-2 convs keep where on the object each coordinate lies.
+    Three stride-2 convs keep where on the object each coordinate lies.  Δ is predicted per
+    category (one 3-vector per class, the one of ``cat_index`` is used): the pooled head's single
+    Δ for every class could not even learn the per-class offset of our shapes from the prior
+    (mug z: prior 0.56, our mugs 0.41).
     """
 
-    def __init__(self, cin: int, out_res: int, channels: int, groups: int, hidden: int) -> None:
+    def __init__(self, cin: int, out_res: int, channels: int, groups: int, hidden: int,
+                 num_categories: int) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c = cin
@@ -171,10 +175,14 @@ class GeometrySizeHead(nn.Module):
             c = channels
         self.features = nn.Sequential(*layers)
         self.fc1 = nn.Linear(channels * (out_res // 8) ** 2, hidden)
-        self.fc2 = nn.Linear(hidden, 3)
+        self.num_categories = int(num_categories)
+        self.fc2 = nn.Linear(hidden, 3 * self.num_categories)
         # Start at the category prior (Δ = 0) so a fine-tuned model's first poses are unchanged.
         nn.init.zeros_(self.fc2.weight)
         nn.init.zeros_(self.fc2.bias)
 
-    def forward(self, pnp_in: torch.Tensor) -> torch.Tensor:
-        return self.fc2(torch.relu(self.fc1(self.features(pnp_in).flatten(1))))
+    def forward(self, pnp_in: torch.Tensor, cat_index: torch.Tensor) -> torch.Tensor:
+        """Δsize B×3 of each crop's own category (``cat_index`` B, 0-based)."""
+        per_class = self.fc2(torch.relu(self.fc1(self.features(pnp_in).flatten(1))))
+        per_class = per_class.view(-1, self.num_categories, 3)
+        return per_class[torch.arange(per_class.shape[0], device=per_class.device), cat_index]

@@ -63,7 +63,7 @@ class LaPoseNet(nn.Module):
             # Half the PnP trunk's width: the head reads the same maps for 3 numbers, not 9.
             width = max(h.pnp_channels // 2, 1)
             self.size_head = GeometrySizeHead(config.pnp_in_channels, r, width, math.gcd(h.pnp_groups, width),
-                                              h.size_hidden)
+                                              h.size_hidden, config.num_categories)
         else:
             size_in = 0
             if self.backbone is not None:
@@ -188,7 +188,7 @@ class LaPoseNet(nn.Module):
             pnp_in += [out[f"log_var_{s}"] * mask for s in streams]
         pnp_in = torch.cat(pnp_in, dim=1)
         if c.size_head_features == "geometry":
-            out["delta_size"] = self.size_head(pnp_in)
+            out["delta_size"] = self.size_head(pnp_in, cat_index)
             out["size"] = out["delta_size"] + prior
         out["rot6d"], out["delta_t"] = self.pnp_net(pnp_in)
         return out

@@ -81,6 +81,9 @@ class TrainConfig:
     #: Every this many epochs, also write a loadable checkpoint ``OUT/snapshots/step_NNNNNNN.pt``
     #: (learning curves); None writes none.
     snapshot_every: int | None = None
+    #: Train only these top-level modules of the network (e.g. ``("size_head",)``); the others
+    #: are frozen.  Empty: train everything.
+    train_only: tuple[str, ...] = ()
     resume: bool = False
     dino_weights: str | None = None
     conv_weights: str | None = None
@@ -467,6 +470,15 @@ def build_training_model(config: TrainConfig):
     # With --init every weight comes from the checkpoint, so "starts from random weights" would mislead.
     model = build_model(model_cfg, dino_weights=config.dino_weights, conv_weights=config.conv_weights,
                         announce=not config.init)
+    if config.train_only:
+        modules = dict(model.named_children())
+        unknown = [m for m in config.train_only if m not in modules]
+        if unknown:
+            raise ValueError(f"train_only (--train-only): no module {', '.join(map(repr, unknown))} in preset "
+                             f"{model_cfg.preset!r}; expected some of {', '.join(sorted(modules))}")
+        for name, module in modules.items():
+            if name not in config.train_only:
+                module.requires_grad_(False)
     if config.init:
         fresh = load_into(model, config.init, partial=config.init_partial)
         if fresh:

@@ -87,6 +87,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--size-head", choices=("both", "conv", "geometry"), default=None,
                    help="size head input: both/conv = pooled stream features (paper/official code), geometry = a "
                         "conv net on the NOCS/PnP maps (default: the preset's or the --init checkpoint's)")
+    p.add_argument("--train-only", action="append", default=None, metavar="MODULE",
+                   help="train only this top-level module of the network (repeatable, e.g. size_head); the rest "
+                        "is frozen")
     p.add_argument("--snapshot-every", type=int, default=None, metavar="EPOCHS",
                    help="also write OUT/snapshots/step_NNNNNNN.pt every this many epochs (learning curves)")
     p.add_argument("--dino-weights", default=None, help="local DINOv2 weights file (the stream is then frozen)")
@@ -122,7 +125,8 @@ def _config(args):
                        precision=args.precision, progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
                        time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min,
                        init_partial=getattr(args, "init_partial", False), size_head=getattr(args, "size_head", None),
-                       snapshot_every=getattr(args, "snapshot_every", None))
+                       snapshot_every=getattr(args, "snapshot_every", None),
+                       train_only=tuple(getattr(args, "train_only", None) or ()))
 
 
 def _report(result) -> None:

@@ -171,6 +171,13 @@ def test_geometry_size_head_reads_the_nocs_maps_and_starts_at_the_prior(targets_
         model.xyz_head.out_layer.bias += 0.3  # shift μ_conv: only the maps change, not the image features
         moved = model(**inputs)["size"]
     assert (base - moved).abs().max() > 1e-4
+    # Δ is per category: the same crop read as another class gets that class's Δ row.
+    with torch.no_grad():
+        as_mug = model(**{**inputs, "cat_index": torch.full((4,), 5)})["delta_size"]
+        as_bowl = model(**{**inputs, "cat_index": torch.full((4,), 1)})["delta_size"]
+        rows = model.size_head.fc2.weight.view(6, 3, -1)
+    assert (as_mug - as_bowl).abs().max() > 1e-4
+    assert not torch.equal(rows[5], rows[1])
     model.train()
     loss = lapose_loss(model(**inputs), targets_for(model, 4), model.config)
     loss["size"].backward()

@@ -241,3 +241,18 @@ def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path
     err = capsys.readouterr().err
     assert "error:" in err and re.search(match, err), err
     assert not out.exists()
+
+
+def test_train_only_updates_the_named_module_and_freezes_the_rest(tmp_path):
+    from lapose.model.checkpoint import write_random_checkpoint
+
+    ckpt = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
+    before = load_checkpoint(ckpt).model.state_dict()
+    result = train(_config(tmp_path / "head", init=ckpt, init_partial=True, size_head="geometry",
+                           train_only=("size_head",)))
+    after = load_checkpoint(result.final).model.state_dict()
+    changed = {k for k in after if not k.startswith("size_head.") and not torch.equal(after[k], before[k])}
+    assert changed == set() and any(not torch.equal(v, torch.zeros_like(v))
+                                    for k, v in after.items() if k.startswith("size_head.fc2"))
+    with pytest.raises(ValueError, match="no module 'size_heads'.*size_head"):
+        train(_config(tmp_path / "bad", train_only=("size_heads",)))
