@@ -55,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.run.inputs import FrameReader, list_frames
     from pipeline.run.config import RunConfig
     from pipeline.run.models import DEFAULT_POSE_CHECKPOINTS
-    from pipeline.run.runner import prepare_run, run_pipeline
+    from pipeline.run.prepare import prepare_run
+    from pipeline.run.runner import run_pipeline
 
     torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory(prefix="lapose-bench-")
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # Warm-up (lazy allocations, oneDNN kernel choice) so the timed run measures steady state.
     from lapose.model.inference import Detection
-    from pipeline.run.runner import _to_model_detection
+    from pipeline.run.prepare import _to_model_detection
 
     warm_mask = np.zeros((480, 640), bool)
     warm_mask[200:280, 280:360] = True

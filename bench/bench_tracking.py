@@ -37,7 +37,7 @@ def _box_iou(a, b) -> float:
 
 def _instance_masks(out: Path, fp) -> list[np.ndarray | None]:
     """Detection mask of each written instance of frame ``fp``: the cached detection with the same box."""
-    from pipeline.run.runner import _cache_path, _load_frame_cache
+    from pipeline.run.cache import _cache_path, _load_frame_cache
 
     cached = _load_frame_cache(_cache_path(out, fp.frame), fp.frame)
     masks = cached.masks()

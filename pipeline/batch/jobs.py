@@ -17,7 +17,8 @@ from pathlib import Path
 
 from pipeline.run.manifest import MANIFEST_NAME, RunManifest, RunStateError, atomic_write_json, config_hash
 from pipeline.run.config import RUN_OPTIONS, RunConfig
-from pipeline.run.runner import PreparedRun, RunSummary, prepare_run
+from pipeline.run.prepare import PreparedRun, prepare_run
+from pipeline.run.runner import RunSummary
 
 BATCH_MANIFEST = "batch.json"
 BATCH_FORMAT = "lapose-batch-manifest"

@@ -4,7 +4,8 @@ from __future__ import annotations
 import logging
 
 from pipeline.run.models import Estimator, InstanceDetector, load_detector, load_estimator
-from pipeline.run.runner import PreparedRun, run_pipeline
+from pipeline.run.prepare import PreparedRun
+from pipeline.run.runner import run_pipeline
 
 from .jobs import BatchReport, SequenceJob
 

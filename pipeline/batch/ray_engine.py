@@ -31,7 +31,8 @@ from lapose.formats.poses import ModelInfo
 from pipeline.run.config import RunConfig
 from pipeline.run.inputs import FrameReader
 from pipeline.run.models import load_detector, load_estimator
-from pipeline.run.runner import OpenRun, PreparedRun, Progress, _process_chunk, finish_run, open_run, prepare_run
+from pipeline.run.prepare import PreparedRun, prepare_run
+from pipeline.run.runner import OpenRun, Progress, _process_chunk, finish_run, open_run
 
 from .jobs import BatchConfig, BatchReport, SequenceJob
 

@@ -1,9 +1,7 @@
 """``lapose addon build`` and ``lapose addon scene``: the command line of :mod:`pipeline.extension`."""
 from __future__ import annotations
 
-# The commands' implementations are imported inside the command functions, so that building the
-# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
-# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
+# Each command imports its implementation when it runs: `lapose --help` 0.14 s, not 0.6 s (docs/architecture.md).
 
 
 def _cmd_scene(args) -> int:

@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-# The commands' implementations are imported inside the command functions, so that building the
-# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
-# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
+# Each command imports its implementation when it runs: `lapose --help` 0.14 s, not 0.6 s (docs/architecture.md).
 
 
 #: The formats of :data:`pipeline.extension.FORMAT_SUFFIXES`, spelt out so that the parser needs no

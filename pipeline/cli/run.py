@@ -9,9 +9,7 @@ import sys
 from pathlib import Path
 
 from lapose.device import DEFAULT_DEVICE
-# The commands' implementations are imported inside the command functions, so that building the
-# parser (`lapose --help`, every start) loads no numpy, OpenCV or pipeline code: 0.14 s instead of
-# 0.6 s on the 2-core machine (docs/architecture.md; tests/test_architecture.py checks it).
+# Each command imports its implementation when it runs: `lapose --help` 0.14 s, not 0.6 s (docs/architecture.md).
 
 SAMPLE_SEQUENCE = Path(__file__).resolve().parents[2] / "examples" / "sample_sequence"
 SAMPLE_OUT = "out/sample_run"
@@ -50,9 +48,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--val-fraction", type=float, default=0.15, help="images held out to measure quality")
     t.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
+    add_device_options(t)
     t.add_argument("--workers", type=int, default=0, help="data loader worker processes")
-    t.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     t.add_argument("--init", help="continue from this detector checkpoint")
     t.add_argument("--augment", choices=("domain", "none"), default="domain",
                    help="domain: scale/crop jitter, photo backgrounds, colour, hue, grayscale, blur, noise, JPEG "
@@ -74,8 +71,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="score only the held-out split train-detector made with this fraction and --seed")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--limit", type=int, default=None, help="only the first N images")
-    e.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
-    e.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    add_device_options(e)
     e.set_defaults(func=eval_detector_command)
 
     a = subparsers.add_parser(
@@ -94,9 +90,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     a.add_argument("--scale-ckpt", help="separate scale-net checkpoint")
     a.add_argument("--no-overlays", action="store_true", help="skip overlay images")
     a.add_argument("--overwrite", action="store_true", help="replace an earlier add-object run in --out")
-    a.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
-    a.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    add_device_options(a)
     a.set_defaults(func=add_object_command)
+
+
+def add_device_options(p: argparse.ArgumentParser) -> None:
+    """--device and --threads of the model commands."""
+    p.add_argument("--device", default=DEFAULT_DEVICE, help=DEVICE_HELP)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
 
 
 def add_run_options(p: argparse.ArgumentParser, batch: bool = False) -> None:

@@ -71,7 +71,7 @@ class RunConfig:
         ``ckpt="model.pt"``, ``gt_masks=True``, ``object_size=["mug.y=0.095"]``, ``no_video=True``.
 
         ``ValueError`` for an unknown option or a malformed size; everything else is checked by
-        :func:`pipeline.run.runner.validate_options` when the run starts.
+        :func:`pipeline.run.prepare.validate_options` when the run starts.
         """
         unknown = sorted(set(options) - set(RUN_OPTIONS))
         if unknown:

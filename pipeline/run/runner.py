@@ -1,65 +1,51 @@
-"""``lapose run`` orchestration: validate, infer per chunk of frames, then build the outputs.
+"""``lapose run`` orchestration: the stages in order, each in its own module.
 
-1. **Validate** everything before any work: frames, camera, detections file or detector
-   checkpoint, pose checkpoint, options.  Bad input raises ``ValueError`` / ``FileNotFoundError``.
-2. **Infer** in fixed chunks of ``chunk_frames`` frames: decode, detect (or read the
-   detections file), then one batched LaPose call over every object of the chunk.  Each
-   frame's raw result is cached atomically under ``OUT/cache/frames/`` and the manifest
-   records the chunk as done.  Chunks are fixed by frame index, so a resumed run batches
-   exactly as an uninterrupted one and produces the same numbers.  A frame that cannot be
-   decoded (or whose detections do not fit it) is recorded as failed; the run goes on.
-3. **Post-process** from the caches (cheap, always redone): tracking that repairs detector
-   noise (:func:`.tracking.track_objects`: duplicates merged, one category per track by vote,
-   short-lived and never-confident tracks dropped; an object whose detection was relabelled by
-   the vote is estimated again with its track's category), one metric scale per track, optional smoothing, then ``poses.jsonl`` (through :mod:`lapose.formats.poses`),
-   the BOP/NOCS exports, overlays, the overlay video and the summary.
+1. **Prepare** (:mod:`.prepare`): validate everything before any work — frames, camera, detections
+   file or detector checkpoint, pose checkpoint (:mod:`.models`), options — and plan the outputs.
+   Bad input raises ``ValueError`` / ``FileNotFoundError``.
+2. **Infer** (here, :func:`_process_chunk`) in fixed chunks of ``chunk_frames`` frames: decode, detect
+   (or read the detections file), then one batched LaPose call over every object of the chunk.  Each
+   frame's raw result is cached atomically (:mod:`.cache`) and the manifest records the chunk as
+   done.  Chunks are fixed by frame index, so a resumed run batches exactly as an uninterrupted one
+   and produces the same numbers.  A frame that cannot be decoded (or whose detections do not fit
+   it) is recorded as failed; the run goes on.
+3. **Post-process** (:mod:`.post`) from the caches (cheap, always redone): tracking that repairs
+   detector noise (:func:`.tracking.track_objects`), re-posing of relabelled objects, one metric
+   scale per track, optional smoothing, the SfM camera path and fusion, then ``poses.jsonl``.
+4. **Write** (:mod:`.outputs`): the BOP/NOCS exports, overlays, the overlay video and the summary.
 """
 from __future__ import annotations
 
-import io
 import logging
-import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from lapose import __version__
-from lapose.categories import CATEGORIES, category, is_symmetric
-from lapose.formats import bop
-from lapose.formats.atomic import atomic_write_bytes
-from lapose.formats.poses import FramePoses, ModelInfo, PoseFormatError, PoseInstance, check_record, write_poses
-
-from . import exports, fusion, overlays
-from .camera import CameraModel, check_size, resolve_camera
-from .config import RunConfig
-from . import models
-from .models import Estimator, InstanceDetector, bundled_scale_checkpoint, load_detector, load_estimator, resolve_checkpoint
+from lapose.formats.poses import ModelInfo, write_poses
 from lapose.formats.world import WORLD_FILE, write_world
-from lapose.fusion import FusionConfig
 
-from .detections import DetectionSet, InstanceDetection, load_detections, load_gt_detections
-from .inputs import (MAX_FRAME_PIXELS, FrameReader, FrameReadError, FrameRef, frame_key, frame_size, list_frames,
-                     video_truncation_warning)
-from .manifest import RunManifest, atomic_write_json, check_output, file_sha256, prepare_output
-from .scale import KnownSize, track_scale
-from .sfm import SfmConfig, SfmResult
-from .smoothing import smooth_track
-from .tracking import TrackerConfig, TrackInput, merge_duplicates, track_objects
+from . import fusion
+from .cache import _cache_path, _save_frame_cache
+from .camera import check_size
+from .config import RunConfig
+from .detections import InstanceDetection
+from .inputs import FrameReader, FrameReadError, FrameRef, frame_key
+from .manifest import RunManifest, atomic_write_json, prepare_output
+from .models import Estimator, InstanceDetector, load_detector, load_estimator
+from .outputs import write_exports, write_overlays
+from .post import build_poses, camera_path
+from .prepare import PreparedRun, _to_model_detection, candidate_floor, prepare_run
+from .tracking import TrackInput, merge_duplicates
+
 
 LOG = logging.getLogger("lapose.run")
-
-DETECTIONS_HELP = ("give --detections FILE (COCO instance JSON with masks, or a NOCS/DualPoseNet results pkl "
-                   "or folder of them), --gt-masks (generated sequences), or --detector CKPT (train one with "
-                   "`lapose train-detector --data DIR "
-                   "--out DIR`)")
 
 
 @dataclass
@@ -143,261 +129,6 @@ class Progress:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
-
-
-# ---------------------------------------------------------------------------- caches
-def _cache_path(out: Path, index: int) -> Path:
-    return out / "cache" / "frames" / f"{index:06d}.npz"
-
-
-def _save_frame_cache(path: Path, intr, dets: list[InstanceDetection], poses: list[Any],
-                      timings: dict[str, float]) -> None:
-    """Per-frame raw result (detections + model outputs), one atomic npz."""
-    n = len(dets)
-    h, w = int(intr.height), int(intr.width)
-    streams = sorted({k for p in poses for k in (p.uncertainty or {})})
-    arrays = {
-        "K": intr.K, "size_hw": np.array([h, w]),
-        "class_ids": np.array([d.class_id for d in dets], np.int64),
-        "bboxes": np.array([d.bbox for d in dets], np.int64).reshape(n, 4),
-        "scores": np.array([d.score for d in dets], np.float64),
-        "masks": np.packbits(np.array([d.mask for d in dets], bool).reshape(n, -1), axis=1) if n
-        else np.zeros((0, 0), np.uint8),
-        "R": np.array([np.asarray(p.R, np.float64) for p in poses]).reshape(n, 3, 3),
-        "t_norm": np.array([np.asarray(p.t_norm, np.float64) for p in poses]).reshape(n, 3),
-        "s_norm": np.array([np.asarray(p.s_norm, np.float64) for p in poses]).reshape(n, 3),
-        "d": np.array([float(p.d) for p in poses], np.float64),
-        "streams": np.array(streams, dtype="U16"),
-        "uncertainty": np.array([[float((p.uncertainty or {}).get(s, np.nan)) for s in streams] for p in poses],
-                                np.float64).reshape(n, len(streams)),
-        "timings": np.array([timings.get(k, 0.0) for k in ("decode", "detect", "pose")]),
-    }
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-@dataclass
-class _Cached:
-    index: int
-    K: np.ndarray
-    hw: tuple[int, int]
-    class_ids: np.ndarray
-    bboxes: np.ndarray
-    scores: np.ndarray
-    packed_masks: np.ndarray
-    R: np.ndarray
-    t_norm: np.ndarray
-    s_norm: np.ndarray
-    d: np.ndarray
-    streams: list[str]
-    uncertainty: np.ndarray
-    timings: np.ndarray
-
-    def masks(self, step: int = 1) -> list[np.ndarray]:
-        h, w = self.hw
-        return [np.unpackbits(p, count=h * w).reshape(h, w).astype(bool)[::step, ::step] for p in self.packed_masks]
-
-
-def _load_frame_cache(path: Path, index: int) -> _Cached:
-    with np.load(path) as z:
-        h, w = (int(v) for v in z["size_hw"])
-        return _Cached(index, z["K"], (h, w), z["class_ids"], z["bboxes"], z["scores"], z["masks"], z["R"],
-                       z["t_norm"], z["s_norm"], z["d"], [str(s) for s in z["streams"]], z["uncertainty"],
-                       z["timings"])
-
-
-# ---------------------------------------------------------------------------- setup
-def _frame_sizes(frames: list[FrameRef]) -> dict[int, tuple[int, int]]:
-    """(width, height) of every frame whose header can be read (images: header only; a video: once).
-
-    A frame whose header cannot be read is left out (it is recorded as failed when decoded);
-    when none can be read, or a frame is too large to process, it is an error.
-    """
-    sizes: dict[int, tuple[int, int]] = {}
-    errors = []
-    with FrameReader() as reader:
-        video_size = None
-        for ref in frames:
-            if ref.video_frame is not None and video_size is not None:
-                sizes[ref.index] = video_size
-                continue
-            try:
-                sizes[ref.index] = frame_size(ref, reader)
-            except FrameReadError as exc:
-                errors.append(str(exc))
-                continue
-            if ref.video_frame is not None:
-                video_size = sizes[ref.index]
-            w, h = sizes[ref.index]
-            if w * h > MAX_FRAME_PIXELS:
-                raise ValueError(f"frame {ref.label} is {w}x{h} ({w * h / 1e6:.0f} megapixels); frames above "
-                                 f"{MAX_FRAME_PIXELS / 1e6:.0f} megapixels are refused (memory): downscale the "
-                                 f"footage and its camera file first")
-    if not sizes:
-        raise ValueError(f"none of the {len(frames)} frames can be read: {errors[0]}")
-    return sizes
-
-
-def validate_options(cfg: RunConfig) -> None:
-    """Reject option values that make no sense (NaN, infinities, out of range), naming the option."""
-    def finite(value: float | None, option: str) -> None:
-        if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)):
-            raise ValueError(f"{option} must be a finite number, got {value!r}")
-
-    finite(cfg.smooth_sigma, "--smooth")
-    if cfg.smooth_sigma < 0:
-        raise ValueError(f"--smooth must be >= 0 frames, got {cfg.smooth_sigma}")
-    finite(cfg.fps, "--fps")
-    if cfg.fps is not None and not 0 < cfg.fps <= 1000:
-        raise ValueError(f"--fps must be in (0, 1000] frames per second, got {cfg.fps}")
-    finite(cfg.fov, "--fov")
-    if cfg.fov is not None and not 0 < cfg.fov < 180:
-        raise ValueError(f"--fov must be a horizontal field of view in (0, 180) degrees, got {cfg.fov}")
-    finite(cfg.min_score, "--min-score")
-    if not 0.0 <= cfg.min_score <= 1.0:
-        raise ValueError(f"--min-score must be in [0, 1], got {cfg.min_score}")
-    if cfg.chunk_frames < 1 or cfg.batch_size < 1:
-        raise ValueError("--chunk-frames and --batch-size must be at least 1")
-    if cfg.bop_scene_id < 0:
-        raise ValueError(f"--bop-scene-id must be >= 0, got {cfg.bop_scene_id}")
-    if cfg.progress not in ("auto", "bar", "log", "none"):
-        raise ValueError(f"--progress must be one of auto, bar, log, none, got {cfg.progress!r}")
-    if cfg.resume and cfg.overwrite:
-        raise ValueError("give either --resume or --overwrite, not both")
-    if cfg.camera is not None and cfg.fov is not None:
-        raise ValueError("give either --camera or --fov, not both")
-    if sum([cfg.detections is not None, cfg.detector is not None, cfg.gt_masks]) > 1:
-        raise ValueError("give only one of --detections, --detector and --gt-masks")
-    if not cfg.out:
-        raise ValueError("--out is required (the folder that receives every output)")
-
-
-def planned_outputs(cfg: RunConfig, frames: list[FrameRef]) -> list[str]:
-    """Every file (relative to OUT) a run of ``frames`` with ``cfg`` may write: the manifest's ownership list."""
-    paths = ["manifest.json", "poses.jsonl", "summary.json", "exports/bop_results.csv",
-             "exports/bop_results_bop19.csv"]
-    for ref in frames:
-        paths.append(_cache_path(Path(), ref.index).as_posix())
-        paths.append(f"exports/nocs/results_{ref.name}.pkl")
-        if cfg.overlays:
-            paths.append(f"overlays/{ref.name}.png")
-            if cfg.heatmap:
-                paths.append(f"heatmaps/{ref.name}.png")
-    if cfg.overlays and cfg.video:
-        paths.append("overlay.mp4")
-    if cfg.blend:
-        paths += ["scene.blend", "scene.blend1"]
-    if cfg.fuse != "off":  # sequence fusion: the world and the cached camera path (COLMAP's scratch files go)
-        paths += [WORLD_FILE, "cache/sfm/sfm.json"]
-    return sorted(set(paths))
-
-
-def _to_model_detection(det: InstanceDetection):
-    from lapose.model.inference import Detection
-
-    return Detection(class_id=int(det.class_id), bbox=np.asarray(det.bbox, np.int64), mask=det.mask,
-                     score=float(det.score))
-
-
-# ---------------------------------------------------------------------------- the run
-@dataclass
-class PreparedRun:
-    """Validated inputs of a run (the result of :func:`prepare_run`)."""
-
-    config: RunConfig
-    frames: list[FrameRef]
-    frame_size: tuple[int, int]  # of the first readable frame
-    camera: CameraModel
-    detections: DetectionSet | None
-    checkpoint: str
-    scale_checkpoint: str | None
-    detector_checkpoint: str | None
-    inference: dict
-    post: dict
-    outputs: list[str] = field(default_factory=list)
-    frame_sizes: dict[int, tuple[int, int]] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-
-
-def _check_frame_cameras(camera: CameraModel, frames: list[FrameRef], sizes: dict[int, tuple[int, int]]) -> None:
-    """Every frame has intrinsics for its own size (mixed sizes: a fixed K fits only its size)."""
-    for ref in frames:
-        if ref.index not in sizes:
-            continue
-        intr = camera.for_frame(ref.name, ref.index, sizes[ref.index])
-        try:
-            check_size(intr, sizes[ref.index], camera.source)
-        except ValueError as exc:
-            raise ValueError(f"frame {ref.label}: {exc}") from None
-
-
-def prepare_run(cfg: RunConfig) -> PreparedRun:
-    """Check every input of ``cfg`` and resolve defaults; raises before any output is written.
-
-    Checked here: options, the output folder (see :func:`.manifest.check_output`), every
-    frame's header and camera, the detections or checkpoints.
-    """
-    validate_options(cfg)
-    if cfg.fuse not in fusion.FUSE_MODES:
-        raise ValueError(f"--fuse must be one of {', '.join(fusion.FUSE_MODES)}, got {cfg.fuse!r}")
-    frames = list_frames(cfg.input)
-    outputs = planned_outputs(cfg, frames)
-    check_output(cfg.out, outputs, cfg.resume, cfg.overwrite)
-    warnings = [w for w in (video_truncation_warning(frames),) if w]
-    for warning in warnings:
-        LOG.warning("%s", warning)
-    sizes = _frame_sizes(frames)
-    size = sizes[min(sizes)]
-    camera = resolve_camera(cfg.camera, cfg.fov, cfg.input, size)
-    _check_frame_cameras(camera, frames, sizes)
-    detections = None
-    detector_ckpt = None
-    if cfg.gt_masks:
-        detections = load_gt_detections(frames)
-    elif cfg.detections is not None:
-        detections = load_detections(cfg.detections, frames)
-        if detections.frame_size is not None and detections.frame_size != size:
-            raise ValueError(f"detections {cfg.detections!r} have {detections.frame_size[0]}x"
-                             f"{detections.frame_size[1]} masks but the frames are {size[0]}x{size[1]}")
-        if not detections.loaders:
-            raise ValueError(f"detections {cfg.detections!r} hold no instance of the six categories "
-                             f"({', '.join(CATEGORIES)}) for any input frame")
-    else:
-        detector_ckpt = resolve_checkpoint(cfg.detector, models.DEFAULT_DETECTOR_CHECKPOINTS, "detector", DETECTIONS_HELP)
-    checkpoint = resolve_checkpoint(cfg.checkpoint, models.DEFAULT_POSE_CHECKPOINTS, "pose",
-                                    "give one with --ckpt CKPT (see docs/pipeline.md)")
-    scale_checkpoint = cfg.scale_checkpoint
-    if scale_checkpoint is not None and not os.path.isfile(scale_checkpoint):
-        raise FileNotFoundError(f"scale checkpoint {scale_checkpoint!r} does not exist")
-    if scale_checkpoint is None and cfg.checkpoint is None:  # the bundled model: use its bundled scale net
-        scale_checkpoint = bundled_scale_checkpoint()
-    inference = {
-        "input": os.path.abspath(cfg.input) if "*" not in cfg.input else cfg.input,
-        "camera": camera.to_dict(),
-        "detections": None if cfg.detections is None else {"path": os.path.abspath(cfg.detections),
-                                                            "sha256": file_sha256(cfg.detections)},
-        "gt_masks": cfg.gt_masks,
-        "detector": None if detector_ckpt is None else {"path": os.path.abspath(detector_ckpt),
-                                                        "sha256": file_sha256(detector_ckpt)},
-        "model": {"path": os.path.abspath(checkpoint), "sha256": file_sha256(checkpoint)},
-        "scale_model": None if scale_checkpoint is None else {
-            "path": os.path.abspath(scale_checkpoint), "sha256": file_sha256(scale_checkpoint)},
-        "min_score": cfg.min_score,
-        "candidates": {"low_score": candidate_floor(cfg), "merge_iou": cfg.tracker.merge_iou,
-                       "merge_containment": cfg.tracker.merge_containment},
-        "chunk_frames": cfg.chunk_frames,
-        "batch_size": cfg.batch_size,
-    }
-    post = {
-        "object_sizes": {k: v.to_text() for k, v in sorted(cfg.object_sizes.items())},
-        "track_sizes": {str(k): v.to_text() for k, v in sorted(cfg.track_sizes.items())},
-        "smooth_sigma": cfg.smooth_sigma, "tracker": asdict(cfg.tracker),
-        "overlays": cfg.overlays, "video": cfg.video, "heatmap": cfg.heatmap, "bop_scene_id": cfg.bop_scene_id,
-        "fuse": cfg.fuse, "fusion": asdict(cfg.fusion), "sfm": asdict(cfg.sfm),
-    }
-    return PreparedRun(cfg, frames, size, camera, detections, checkpoint, scale_checkpoint, detector_ckpt,
-                       inference, post, outputs, sizes, warnings)
 
 
 @dataclass
@@ -550,11 +281,6 @@ def _fill_counts(summary: RunSummary, manifest: RunManifest, prep: PreparedRun) 
         summary.objects = int(manifest.data["summary"].get("objects", summary.objects))
 
 
-def candidate_floor(cfg: RunConfig) -> float:
-    """Least detection score that is posed at all: ``--min-score``, or the tracker's lower hysteresis score."""
-    return min(cfg.min_score, cfg.tracker.low_score)
-
-
 def _candidates(dets: list[InstanceDetection], cfg: RunConfig) -> list[InstanceDetection]:
     """Detections of one frame worth posing: above :func:`candidate_floor`, duplicates of one object merged
     (the same step as in tracking, done here so that no pose is computed for a duplicate)."""
@@ -638,292 +364,3 @@ def _process_chunk(prep: PreparedRun, refs: list[FrameRef], reader: FrameReader,
         n_objects += len(dets)
     stage["write"] += time.perf_counter() - t0
     return n_objects
-
-
-# ---------------------------------------------------------------------------- post stage
-def _rel_image(ref: FrameRef, out: Path) -> str:
-    path = os.path.abspath(ref.path)
-    try:
-        return os.path.relpath(path, os.path.abspath(out))
-    except ValueError:  # another drive on Windows
-        return path
-
-
-def camera_path(prep: PreparedRun, manifest: RunManifest, out: Path) -> tuple[SfmResult | None, bool, str]:
-    """The SfM of the run's frames when fusion is wanted: (result or None, reused, why not)."""
-    cfg = prep.config
-    wanted, reason = fusion.decide(cfg.fuse, len(prep.frames))
-    if not wanted:
-        return None, False, reason
-    try:
-        Ks = {tuple(np.round(prep.camera.for_frame(r.name, r.index).K, 9).ravel()) for r in prep.frames}
-    except ValueError as exc:
-        return None, False, f"no intrinsics for every frame ({exc})"
-    if len(Ks) != 1:
-        return None, False, "the intrinsics change between frames (fusion needs one camera)"
-    K = prep.camera.for_frame(prep.frames[0].name, prep.frames[0].index).K
-    reader = FrameReader()
-    try:
-        frames = [(r.index, r.label, (lambda r=r: reader.read(r))) for r in prep.frames]
-        result, reused = fusion.run_sfm(frames, K, out / "cache" / "sfm", cfg.sfm)
-    finally:
-        reader.close()
-    return result, reused, ""
-
-
-def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info: ModelInfo, estimator: Estimator,
-                sfm: SfmResult | None = None, sfm_reused: bool = False, skip_reason: str = "--fuse off",
-                ) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]], fusion.FusionOutcome]:
-    """Tracking, per-track scale, smoothing and sequence fusion over the cached frames → one FramePoses per frame.
-
-    Detections whose category the track vote changed are posed again by ``estimator`` with the
-    track's category (the pose network is category-aware).  Also returns the NOCS pass-through
-    fields per frame, per frame the cache index of each written instance (instances are written
-    sorted by track id), and the fusion outcome (world + report; ``sfm`` None: no fusion,
-    ``skip_reason`` says why).
-    """
-    cfg = prep.config
-    cached = {}
-    for r in prep.frames:
-        if manifest.is_done(r.index):
-            try:
-                cached[r.index] = _load_frame_cache(_cache_path(out, r.index), r.index)
-            except (OSError, ValueError, KeyError) as exc:  # cache deleted or damaged by hand
-                manifest.mark_failed(r.index, f"cached result unreadable ({exc}); --resume redoes it")
-    done = [r for r in prep.frames if r.index in cached]
-    step = 4  # masks at 1/4 resolution are plenty for frame-to-frame overlap
-    inputs = []
-    for r in done:
-        c = cached[r.index]
-        masks = c.masks(step)
-        inputs.append([TrackInput(int(cid), c.bboxes[i], masks[i], float(c.scores[i]))
-                       for i, cid in enumerate(c.class_ids)])
-    result = track_objects(inputs, [r.index for r in done], cfg.tracker, cfg.min_score)
-    ids = result.ids
-    if any(result.dropped.values()):
-        LOG.info("tracking: %d tracks; dropped detections: %s", result.tracks,
-                 ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in result.dropped.items() if v))
-
-    # Gather per-track observations in frame order.
-    tracks: dict[int, list[tuple[int, int]]] = {}
-    for r, frame_ids in zip(done, ids):
-        for i, tid in enumerate(frame_ids):
-            if tid is not None:
-                tracks.setdefault(tid, []).append((r.index, i))
-    relabelled = [(f, i, result.categories[tid]) for tid, obs in tracks.items() for f, i in obs
-                  if int(cached[f].class_ids[i]) != result.categories[tid]]
-    redone = _repose(prep, estimator, cached, relabelled)
-    pose = lambda f, i: redone.get((f, i)) or (cached[f].R[i], cached[f].t_norm[i], cached[f].s_norm[i],  # noqa: E731
-                                               float(cached[f].d[i]), _cached_uncertainty(cached[f], i))
-    # (R, t_norm, s_norm, d, extra, uncertainty, source) per observation
-    poses_by_obs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float, dict, dict, str]] = {}
-    fusion_input: dict[int, tuple[str, list[fusion.Observation]]] = {}
-    track_scales: dict[int, tuple[float, str]] = {}
-    for tid, obs in tracks.items():
-        cat_name = category(result.categories[tid]).name
-        d_frames = np.array([pose(f, i)[3] for f, i in obs])
-        s_frames = np.array([pose(f, i)[2] for f, i in obs])
-        scale = track_scale(tid, cat_name, d_frames, s_frames, cfg.object_sizes, cfg.track_sizes)
-        track_scales[tid] = (scale.d, scale.source)
-        fusion_input[tid] = (cat_name, [fusion.Observation(f, *pose(f, i)[:3], pose(f, i)[3], _sigma2(pose(f, i)[4]))
-                                        for f, i in obs])
-        R = np.array([pose(f, i)[0] for f, i in obs])
-        t_norm = np.array([pose(f, i)[1] for f, i in obs])
-        if cfg.smooth_sigma > 0:
-            R, t_norm = smooth_track(np.array([f for f, _ in obs]), R, t_norm, cfg.smooth_sigma,
-                                     is_symmetric(cat_name))
-        for k, (f, i) in enumerate(obs):
-            if not (np.all(np.isfinite(R[k])) and np.all(np.isfinite(t_norm[k]))):
-                LOG.warning("frame %d: dropping a %s whose predicted pose is not finite", f, cat_name)
-                continue
-            d_frame = pose(f, i)[3]
-            info = {"d_frame": d_frame if np.isfinite(d_frame) else None, "scale_source": scale.source,
-                    "scale_spread": None if not np.isfinite(scale.spread) else round(scale.spread, 6),
-                    "track_frames": scale.frames}
-            detected = int(cached[f].class_ids[i])
-            if detected != result.categories[tid]:
-                info["detected_category"] = category(detected).name  # relabelled by the track's vote
-            poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info, pose(f, i)[4], "model")
-
-    fused = fusion.fuse(cfg.fuse, sfm, sfm_reused, skip_reason, fusion_input, track_scales,
-                        [(r.index, _rel_image(r, out), r.video_frame) for r in prep.frames], cfg.fusion)
-    _apply_fusion(fused, tracks, poses_by_obs)
-
-    frames_out: list[FramePoses] = []
-    extras: dict[int, dict] = {}
-    orders: dict[int, list[int]] = {}
-    failed = manifest.failed()
-    tracks_ids = dict(zip([r.index for r in done], ids))
-    for ref in prep.frames:
-        image = _rel_image(ref, out)
-        if ref.index not in cached:
-            try:
-                intr = prep.camera.for_frame(ref.name, ref.index, prep.frame_sizes.get(ref.index, prep.frame_size))
-                K, w, h = intr.K, intr.width, intr.height
-            except ValueError:
-                K, (w, h) = np.eye(3), prep.frame_size
-            frames_out.append(FramePoses(ref.index, image, K, w, h, [], ref.video_frame,
-                                         extra={"status": "failed", "error": failed.get(ref.index, "not processed")}))
-            continue
-        c = cached[ref.index]
-        instances = []
-        order = sorted((i for i in range(len(tracks_ids[ref.index])) if (ref.index, i) in poses_by_obs),
-                       key=lambda i: tracks_ids[ref.index][i])
-        for i in order:
-            tid = tracks_ids[ref.index][i]
-            R, t_norm, s_norm, d, info, unc, source = poses_by_obs[(ref.index, i)]
-            instances.append(PoseInstance(
-                track_id=tid, category=category(result.categories[tid]).name, R=R, t_norm=t_norm, s_norm=s_norm,
-                d=d, score=float(np.clip(c.scores[i], 0.0, 1.0)), bbox=c.bboxes[i].astype(np.float64),
-                uncertainty=unc or None, source=source, model=model_info, extra=info))
-        record = FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], instances, ref.video_frame,
-                            extra={"status": "done"})
-        try:
-            check_record(record.to_json(), where=f"frame {ref.index}")
-        except PoseFormatError as exc:  # e.g. a degenerate prediction: keep the run, report the frame
-            manifest.mark_failed(ref.index, f"invalid pose output: {exc}")
-            LOG.warning("frame %s failed: %s", ref.label, exc)
-            frames_out.append(FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], [], ref.video_frame,
-                                         extra={"status": "failed", "error": str(exc)[:500]}))
-            continue
-        orders[ref.index] = order
-        frames_out.append(record)
-        if prep.detections is not None:
-            extras[ref.index] = prep.detections.extras_for(ref)
-    return frames_out, len(tracks), extras, orders, fused
-
-
-def _sigma2(uncertainty: dict[str, float]) -> float:
-    """Mean predicted σ² over an instance's streams (NaN when none), the fusion weight's input."""
-    values = [v for v in uncertainty.values() if np.isfinite(v)]
-    return float(np.mean(values)) if values else float("nan")
-
-
-def _apply_fusion(fused: fusion.FusionOutcome, tracks: dict[int, list[tuple[int, int]]],
-                  poses_by_obs: dict[tuple[int, int], tuple]) -> None:
-    """Replace the per-frame poses of fused tracks by the fused one (the per-frame estimate goes
-    under ``extra.per_frame``); frames of a fused track without a camera keep their own rotation
-    and t_norm but take the fused scale and shape, so the object keeps one size."""
-    fused_scale = {tid: (s_norm, d) for (_, tid), (_, _, s_norm, d, _) in fused.poses.items()}
-    for tid, obs in tracks.items():
-        if tid not in fused_scale:
-            continue
-        for f, i in obs:
-            if (f, i) not in poses_by_obs:
-                continue
-            R, t_norm, s_norm, d, info, unc, _ = poses_by_obs[(f, i)]
-            per_frame = {"R": np.asarray(R).tolist(), "t_norm": np.asarray(t_norm).tolist(),
-                         "s_norm": np.asarray(s_norm).tolist(), "d": float(d)}
-            if (f, tid) in fused.poses:
-                R_f, t_norm_f, s_norm_f, d_f, extra = fused.poses[(f, tid)]
-                poses_by_obs[(f, i)] = (R_f, t_norm_f, s_norm_f, d_f,
-                                        {**info, **extra, "scale_source": fused.report.get("scale_source"),
-                                         "per_frame": per_frame}, unc, "fused")
-            else:
-                s_norm_f, d_f = fused_scale[tid]
-                poses_by_obs[(f, i)] = (R, t_norm, s_norm_f, d_f,
-                                        {**info, "fusion": {"note": "frame without camera: per-frame pose, fused size"},
-                                         "per_frame": per_frame}, unc, "model")
-
-
-def _cached_uncertainty(c: _Cached, i: int) -> dict[str, float]:
-    return {s: float(c.uncertainty[i, j]) for j, s in enumerate(c.streams) if np.isfinite(c.uncertainty[i, j])}
-
-
-def _repose(prep: PreparedRun, estimator: Estimator, cached: dict[int, _Cached],
-            items: list[tuple[int, int, int]]) -> dict[tuple[int, int], tuple]:
-    """Pose again the cached detections ``(frame, index, class_id)`` with a new category.
-
-    Returns ``(frame, index) → (R, t_norm, s_norm, d, uncertainty)``; a frame that can no longer be read,
-    or whose new pose inference fails, keeps its cached poses (a warning says so).
-    """
-    if not items:
-        return {}
-    refs = {r.index: r for r in prep.frames}
-    by_frame: dict[int, list[tuple[int, int]]] = {}
-    for f, i, cid in items:
-        by_frame.setdefault(f, []).append((i, cid))
-    out: dict[tuple[int, int], tuple] = {}
-    frames = sorted(by_frame)
-    chunk = prep.config.chunk_frames
-    with FrameReader() as reader:
-        for start in range(0, len(frames), chunk):
-            batch, keys = [], []
-            for f in frames[start:start + chunk]:
-                c = cached[f]
-                try:
-                    rgb = reader.read(refs[f])
-                except FrameReadError as exc:
-                    LOG.warning("frame %s: cannot re-read it to pose relabelled objects (%s); cached poses kept",
-                                refs[f].label, exc)
-                    continue
-                intr = prep.camera.for_frame(refs[f].name, refs[f].index)
-                masks = c.masks()
-                dets = [_to_model_detection(InstanceDetection(cid, c.bboxes[i], masks[i], float(c.scores[i])))
-                        for i, cid in by_frame[f]]
-                batch.append((rgb, intr, dets))
-                keys.append([(f, i) for i, _ in by_frame[f]])
-            if not batch:
-                continue
-            try:
-                predicted = estimator.predict(batch)
-            except Exception as exc:  # noqa: BLE001 - the cached poses are still a usable answer
-                LOG.warning("posing relabelled objects again failed (%s); their cached poses are kept", exc)
-                continue
-            for frame_keys, poses in zip(keys, predicted):
-                for key, p in zip(frame_keys, poses):
-                    out[key] = (np.asarray(p.R, np.float64), np.asarray(p.t_norm, np.float64),
-                                np.asarray(p.s_norm, np.float64), float(p.d),
-                                {k: float(v) for k, v in (p.uncertainty or {}).items() if np.isfinite(v)})
-    return out
-
-
-def write_exports(prep: PreparedRun, manifest: RunManifest, out: Path, frames_poses: list[FramePoses],
-                  extras: dict[int, dict]) -> None:
-    done = [fp for fp in frames_poses if manifest.is_done(fp.frame)]
-    refs = {r.index: r for r in prep.frames}
-    im_ids = {fp.frame: int(refs[fp.frame].name) if refs[fp.frame].name.isdigit() else fp.frame for fp in done}
-    times = {fp.frame: float((manifest.frame_record(fp.frame) or {}).get("seconds", -1.0)) for fp in done}
-    bop.write_bop_csv(out / "exports", done, im_ids, prep.config.bop_scene_id, times)
-    exports.write_nocs_results(out / "exports" / "nocs", done, {fp.frame: refs[fp.frame].name for fp in done},
-                               extras)
-
-
-def write_overlays(prep: PreparedRun, manifest: RunManifest, out: Path, frames_poses: list[FramePoses],
-                   orders: dict[int, list[int]]) -> None:
-    cfg = prep.config
-    refs = {r.index: r for r in prep.frames}
-    written: list[Path] = []
-    heat_range = None
-    if cfg.heatmap:
-        values = [inst.uncertainty_score() for fp in frames_poses for inst in fp.instances if inst.uncertainty]
-        heat_range = (float(np.min(values)), float(np.max(values))) if values else None
-    with FrameReader() as reader:
-        for fp in frames_poses:
-            if not manifest.is_done(fp.frame):
-                continue
-            ref = refs[fp.frame]
-            try:
-                rgb = reader.read(ref)
-            except FrameReadError:
-                continue
-            path = out / "overlays" / f"{ref.name}.png"
-            overlays.write_png(path, overlays.draw_frame(rgb, fp))
-            written.append(path)
-            if heat_range is not None:
-                cached = _load_frame_cache(_cache_path(out, fp.frame), fp.frame)
-                masks = cached.masks()
-                overlays.write_png(out / "heatmaps" / f"{ref.name}.png",
-                                   overlays.draw_heatmap(rgb, fp, [masks[j] for j in orders[fp.frame]], heat_range))
-    if cfg.video and written:
-        fps = cfg.fps or _source_fps(prep.frames) or 10.0
-        overlays.write_video(out / "overlay.mp4", written, fps)
-
-
-def _source_fps(frames: list[FrameRef]) -> float | None:
-    if frames and frames[0].video_frame is not None:
-        cap = cv2.VideoCapture(frames[0].path)
-        fps = cap.get(cv2.CAP_PROP_FPS)
-        cap.release()
-        return float(fps) if fps and fps > 0 else None
-    return None

@@ -5,20 +5,10 @@ import numpy as np
 import pytest
 
 from lapose.formats import bop
-from lapose.formats.poses import FramePoses, PoseInstance
-from lapose.geometry import rot_y
 
 
-def _frame(index=0, n=2):
-    K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
-    insts = [PoseInstance.from_metric(i + 1, "mug" if i else "bottle", rot_y(30.0 * i), [0.05 * i, 0.0, 0.6],
-                                      [0.08, 0.2, 0.08], score=0.5 + 0.1 * i, bbox=[10, 10, 50, 40],
-                                      uncertainty={"conv": 0.01 * (i + 1)}) for i in range(n)]
-    return FramePoses(index, "f.png", K, 128, 96, insts)
-
-
-def test_bop_csv_round_trip(tmp_path):
-    fp = _frame()
+def test_bop_csv_round_trip(tmp_path, pose_frame):
+    fp = pose_frame()
     bop.write_bop_csv(tmp_path, [fp], {0: 42}, scene_id=3, times={0: 0.5})
     rows = bop.read_bop_csv(tmp_path / "bop_results.csv")
     assert len(rows) == 2 and rows[0]["scene_id"] == 3 and rows[0]["im_id"] == 42 and rows[0]["obj_id"] == 1
@@ -71,8 +61,8 @@ def test_missing_and_broken_camera_files(tmp_path):
         bop.read_camera_file(str(tmp_path / "bad.json"), (320, 240))
 
 
-def test_standard_csv_reads_without_extension_columns(tmp_path):
-    bop.write_bop_csv(tmp_path, [_frame()], {0: 5})
+def test_standard_csv_reads_without_extension_columns(tmp_path, pose_frame):
+    bop.write_bop_csv(tmp_path, [pose_frame()], {0: 5})
     rows = bop.read_bop_csv(tmp_path / "bop_results_bop19.csv")
     assert [r["im_id"] for r in rows] == [5, 5] and "size" not in rows[0] and "track_id" not in rows[0]
     assert rows[0]["time"] == -1.0 and np.allclose(rows[0]["R"], np.eye(3))

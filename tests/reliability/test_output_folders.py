@@ -147,7 +147,7 @@ def test_error_disk_full_then_resume_recovers(ws, tiny_ckpt, hashes, capsys, mon
     import errno
 
     from lapose.formats import atomic
-    from pipeline.run import runner
+    from pipeline.run import cache
 
     reference = tmp_path / "reference"
     rc, _, err = run_cli(run_args(ws, tiny_ckpt, reference, "--chunk-frames", "2"), capsys)
@@ -162,14 +162,14 @@ def test_error_disk_full_then_resume_recovers(ws, tiny_ckpt, hashes, capsys, mon
                 raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real(path, data)
 
-    monkeypatch.setattr(runner, "atomic_write_bytes", full_disk)
+    monkeypatch.setattr(cache, "atomic_write_bytes", full_disk)
     out = ws / "out"
     rc, _, err = run_cli(run_args(ws, tiny_ckpt, out, "--chunk-frames", "2"), capsys)
     assert_clear_error(rc, err, "no space left on device", "000004.npz", "--resume")
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "running" and len(manifest["frames"]) == 4
     assert not [p for p in out.rglob(".*.tmp")], "a torn temp file was left"
-    monkeypatch.setattr(runner, "atomic_write_bytes", real)
+    monkeypatch.setattr(cache, "atomic_write_bytes", real)
     rc, _, err = run_cli(run_args(ws, tiny_ckpt, out, "--chunk-frames", "2", "--resume"), capsys)
     assert rc == 0, err
     assert _same_poses(out, reference)

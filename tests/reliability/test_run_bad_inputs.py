@@ -221,9 +221,9 @@ def test_bad_run_input_is_a_clear_error_before_any_work(case_id, setup, needles,
 
 
 def test_error_frame_too_large_is_refused_up_front(ws, tiny_ckpt, hashes, capsys, monkeypatch):
-    from pipeline.run import runner
+    from pipeline.run import prepare
 
-    monkeypatch.setattr(runner, "MAX_FRAME_PIXELS", 100 * 100)  # the 160x120 frames stand for a huge one
+    monkeypatch.setattr(prepare, "MAX_FRAME_PIXELS", 100 * 100)  # the 160x120 frames stand for a huge one
     before = hashes(ws)
     rc, _, err = run_cli(base(ws, tiny_ckpt), capsys)
     assert_clear_error(rc, err, "000000.png", "160x120", "refused (memory)")

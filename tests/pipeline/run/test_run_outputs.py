@@ -5,19 +5,10 @@ import numpy as np
 import pytest
 
 from lapose.formats.nocs_results import read_results
-from lapose.formats.poses import FramePoses, PoseInstance
-from lapose.geometry import project_box, rot_y
+from lapose.geometry import project_box
 from pipeline.run import exports, overlays
 from lapose.formats.atomic import atomic_write_bytes
 from pipeline.run.manifest import RunStateError, prepare_output
-
-
-def _frame(index=0, n=2):
-    K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
-    insts = [PoseInstance.from_metric(i + 1, "mug" if i else "bottle", rot_y(30.0 * i), [0.05 * i, 0.0, 0.6],
-                                      [0.08, 0.2, 0.08], score=0.5 + 0.1 * i, bbox=[10, 10, 50, 40],
-                                      uncertainty={"conv": 0.01 * (i + 1)}) for i in range(n)]
-    return FramePoses(index, "f.png", K, 128, 96, insts)
 
 
 def test_prepare_output_states(tmp_path):
@@ -55,8 +46,8 @@ def test_atomic_write_leaves_no_temp_and_keeps_old_on_failure(tmp_path, monkeypa
     assert target.read_bytes() == b"first" and [p.name for p in tmp_path.iterdir()] == ["a.bin"]
 
 
-def test_nocs_export_is_readable_by_the_metrics_reader(tmp_path):
-    fp = _frame()
+def test_nocs_export_is_readable_by_the_metrics_reader(tmp_path, pose_frame):
+    fp = pose_frame()
     extras = {0: {"gt_class_ids": np.array([1]), "gt_RTs": np.eye(4)[None] * [1, 1, 1, 1],
                   "gt_scales": np.ones((1, 3)) / np.sqrt(3), "pred_masks": None}}
     exports.write_nocs_results(tmp_path, [fp], {0: "0000"}, extras)
@@ -67,8 +58,8 @@ def test_nocs_export_is_readable_by_the_metrics_reader(tmp_path):
     assert rec["pred_class_ids"].tolist() == [1, 6] and rec["gt_class_ids"].tolist() == [1]
 
 
-def test_overlay_draws_box_edges_where_projected(tmp_path):
-    fp = _frame(n=1)
+def test_overlay_draws_box_edges_where_projected(tmp_path, pose_frame):
+    fp = pose_frame(n=1)
     rgb = np.zeros((96, 128, 3), np.uint8)
     drawn = overlays.draw_frame(rgb, fp)
     inst = fp.instances[0]
