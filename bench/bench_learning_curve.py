@@ -9,7 +9,7 @@ Each ``--run LABEL=DIR`` is a training run written with ``lapose train --snapsho
 with ground-truth masks on the first ``--limit`` test images, bf16 inference.  Samples seen =
 step × the run's batch size + ``--init-samples`` (what its ``--init`` checkpoint had already seen).
 ``--baseline`` adds one point (e.g. the shipped model at ``--init-samples``).  Evaluations are
-cached in ``OUT`` (a rerun only evaluates new snapshots).  Prints and writes
+cached in ``OUT/<run folder name>/`` (a rerun only evaluates new snapshots).  Prints and writes
 ``OUT/learning_curve.json``; ``--plot`` draws NIoU25, 10°, 0.5d and 10°0.5d against samples seen.
 """
 from __future__ import annotations
@@ -49,13 +49,15 @@ def run_points(label: str, run: Path, args) -> list[dict]:
     for snap in sorted((run / "snapshots").glob("step_*.pt")):
         step = int(snap.stem.split("_")[1])
         points.append({"label": label, "step": step, "samples": args.init_samples + step * batch,
-                       **evaluate_point(snap, Path(args.out) / label / snap.stem, args)})
+                       **evaluate_point(snap, Path(args.out) / run.name / snap.stem, args)})
     final = run / "model.pt"
-    if final.exists():
-        extra = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
-        step = int(extra.get("steps", points[-1]["step"] if points else 0))
+    summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
+    if points and summary.get("steps") == points[-1]["step"]:
+        points[-1]["final"] = True  # the last snapshot is the end of the run
+    elif final.exists():
+        step = int(summary.get("steps", points[-1]["step"] if points else 0))
         points.append({"label": label, "step": step, "samples": args.init_samples + step * batch, "final": True,
-                       **evaluate_point(final, Path(args.out) / label / "final", args)})
+                       **evaluate_point(final, Path(args.out) / run.name / "final", args)})
     return points
 
 
@@ -83,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", action="append", required=True, metavar="LABEL=DIR")
     p.add_argument("--baseline", default=None, help="one extra checkpoint, plotted at --init-samples")
+    p.add_argument("--baseline-label", default="shipped", help="its label in the JSON and the plot")
     p.add_argument("--init-samples", type=int, default=0, help="samples the runs' --init checkpoint had seen")
     p.add_argument("--data", required=True)
     p.add_argument("--scale-ckpt", default=None)
@@ -95,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     args.frame_size = (w, h)
     points = []
     if args.baseline:
-        points.append({"label": "baseline", "step": 0, "samples": args.init_samples,
+        points.append({"label": args.baseline_label, "step": 0, "samples": args.init_samples,
                        **evaluate_point(Path(args.baseline), Path(args.out) / "baseline", args)})
     for spec in args.run:
         label, _, folder = spec.partition("=")

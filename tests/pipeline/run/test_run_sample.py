@@ -2,7 +2,7 @@
 
 Tolerances come from the measured accuracy of the default model on this sample with its GT masks
 (docs/benchmarks.md, "Pipeline"): median rotation error 13.2°, translation error 9.5 cm,
-‖t/d error‖ 0.32 and relative scale error 7.7 %.  A random ``tiny`` model measured 82°, 22 cm, 0.74
+‖t/d error‖ 0.32, relative scale error 7.7 % and 7.3 % of objects within 10° and 0.2·d.  A random ``tiny`` model measured 82°, 22 cm, 0.74
 and 37 % on a generated sequence, so this test fails if the checkpoint were untrained.
 Skipped when the sample
 or the default model is not in the checkout.
@@ -21,11 +21,14 @@ from pipeline.run.models import DEFAULT_POSE_CHECKPOINTS
 SAMPLE = Path(__file__).resolve().parents[3] / "examples" / "sample_sequence"
 DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
 
-#: Measured on the sample with the default model (see docs/benchmarks.md) plus margin.
-MAX_MEDIAN_ROT_DEG = 20.0
-MAX_MEDIAN_T_CM = 14.0
-MAX_MEDIAN_T_NORM = 0.5
-MAX_MEDIAN_D_REL = 0.15
+#: Measured on the sample with the default model (see docs/benchmarks.md) plus a ~20 % margin
+#: (15 Dec 2026: 13.2°, 9.5 cm, 0.32, 7.7 %; fp32 here, bf16 in the measurement: same to 0.1).
+MAX_MEDIAN_ROT_DEG = 16.0
+MAX_MEDIAN_T_CM = 11.5
+MAX_MEDIAN_T_NORM = 0.40
+MAX_MEDIAN_D_REL = 0.10
+#: Share of the 96 objects within 10° and 0.2·d (measured 7.3 %: 7 objects); at least 5.
+MIN_SHARE_10DEG_02D = 0.05
 
 
 @pytest.mark.slow
@@ -44,3 +47,4 @@ def test_sample_poses_agree_with_ground_truth(tmp_path, capsys):
     assert stats["median_t_cm"] <= MAX_MEDIAN_T_CM, stats
     assert stats["median_t_norm"] <= MAX_MEDIAN_T_NORM, stats
     assert stats["median_d_rel"] <= MAX_MEDIAN_D_REL, stats
+    assert stats["frac_10deg_0.2d"] >= MIN_SHARE_10DEG_02D, stats
