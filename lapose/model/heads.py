@@ -11,6 +11,15 @@ def _conv_gn_act(cin: int, cout: int, groups: int, act: type[nn.Module] = nn.GEL
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.GroupNorm(groups, cout), act())
 
 
+def stride2_trunk(cin: int, channels: int, groups: int) -> nn.Sequential:
+    """Three (3×3 stride-2 conv, GroupNorm, ReLU): R×R maps → channels×R/8×R/8 (the conv-PnP's trunk)."""
+    layers: list[nn.Module] = []
+    for i in range(3):
+        layers += [nn.Conv2d(cin if i == 0 else channels, channels, 3, stride=2, padding=1, bias=False),
+                   nn.GroupNorm(groups, channels), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
 class UpsampleDecoder(nn.Module):
     """grid → out_res: (deconv ×2, convs) then (bilinear ×2, convs) per further doubling.
 
@@ -102,13 +111,7 @@ class ConvPnP(nn.Module):
     def __init__(self, cin: int, out_res: int, channels: int, groups: int, fc: tuple[int, int],
                  delta_z_init: float = 0.0) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
-        c = cin
-        for _ in range(3):
-            layers += [nn.Conv2d(c, channels, 3, stride=2, padding=1, bias=False), nn.GroupNorm(groups, channels),
-                       nn.ReLU()]
-            c = channels
-        self.features = nn.Sequential(*layers)
+        self.features = stride2_trunk(cin, channels, groups)
         flat = channels * (out_res // 8) ** 2
         self.fc1, self.fc2 = nn.Linear(flat, fc[0]), nn.Linear(fc[0], fc[1])
         self.fc_r, self.fc_t = nn.Linear(fc[1], 6), nn.Linear(fc[1], 2)
@@ -167,13 +170,7 @@ class GeometrySizeHead(nn.Module):
     def __init__(self, cin: int, out_res: int, channels: int, groups: int, hidden: int,
                  num_categories: int) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
-        c = cin
-        for _ in range(3):
-            layers += [nn.Conv2d(c, channels, 3, stride=2, padding=1, bias=False), nn.GroupNorm(groups, channels),
-                       nn.ReLU()]
-            c = channels
-        self.features = nn.Sequential(*layers)
+        self.features = stride2_trunk(cin, channels, groups)
         self.fc1 = nn.Linear(channels * (out_res // 8) ** 2, hidden)
         self.num_categories = int(num_categories)
         self.fc2 = nn.Linear(hidden, 3 * self.num_categories)
