@@ -32,9 +32,6 @@ HEAVY = frozenset({"torch", "torchvision", "timm", "safetensors", "bpy", "bpy_ex
                    "ray", "pandas", "pyarrow", "pycolmap", "matplotlib", "trimesh", "pxr", "scipy"})
 #: Modules whose import must stay light by contract, so they import their workers in each function.
 LIGHT_BY_CONTRACT = {"pipeline.api": "``import pipeline.api`` loads no torch, bpy or cv2 (tests/test_api.py)"}
-#: Modules another change is editing now (the size head); their function-level imports of light
-#: modules move to the top once it has landed.
-NOT_YET_HOISTED = {"lapose.model.network", "lapose.training.trainer"}
 #: Modules Blender's Python offers the add-on besides the standard library.
 BLENDER_MODULES = frozenset({"bpy", "bpy_extras", "mathutils", "addon_utils", "numpy"})
 
@@ -230,7 +227,6 @@ def test_imports_sit_at_module_top_unless_heavy():
     heavy, vendored, stdlib = _heavy_modules(), _vendored_modules(), set(sys.stdlib_module_names)
     lazy = [f"{i.where}: {i.target}" for i in IMPORTS if not i.top and _root(i.target) not in HEAVY
             and i.target not in heavy and i.target != "__future__" and i.source not in LIGHT_BY_CONTRACT and not i.source.startswith("pipeline.cli")
-            and i.source not in NOT_YET_HOISTED
             and not (i.source in vendored and _root(i.target) not in stdlib | BLENDER_MODULES | {"lapose"})]
     assert lazy == []
 

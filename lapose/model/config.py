@@ -21,9 +21,6 @@ from typing import Literal
 Streams = Literal["both", "conv", "dino"]
 VarianceModel = Literal["laplace", "gaussian", "none"]
 
-IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
-IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
-
 
 @dataclass(frozen=True)
 class ConvStreamConfig:

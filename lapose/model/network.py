@@ -10,7 +10,7 @@ from torch import nn
 
 from lapose.categories import NUM_CATEGORIES, mean_size_table
 
-from .config import ModelConfig
+from .config import ModelConfig, preset
 from .heads import ConvPnP, GeometrySizeHead, NocsHead, SizeHead, VarianceHead
 from .streams import ConvStream, DinoStream
 
@@ -198,8 +198,6 @@ def build_model(config: ModelConfig | str, dino_weights: str | os.PathLike | Non
                 conv_weights: str | os.PathLike | None = None, announce: bool = True) -> LaPoseNet:
     """Build the network of ``config`` (a :class:`ModelConfig` or a preset name), optionally with
     local pretrained stream weights (DINOv2 is then frozen).  Never downloads anything."""
-    from .config import preset
-
     cfg = preset(config) if isinstance(config, str) else config
     model = LaPoseNet(cfg)
     model.load_backbone_weights(dino=dino_weights, conv=conv_weights, announce=announce)

@@ -28,10 +28,21 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from timm.optim import Lookahead, RAdam
+from torch.utils.data import DataLoader
+from tqdm import tqdm
 
-from lapose.device import resolve_device
 from lapose.data.dataset import (EpochTaggedSampler, MixedSampler, NocsInstanceDataset, SampleConfig, SourceSpec,
                                  collate)
+from lapose.device import resolve_device
+from lapose.formats.atomic import atomic_write, atomic_write_json
+from lapose.losses import PoseTargets, lapose_loss
+from lapose.model.checkpoint import (checkpoint_config, load_into, load_scale_checkpoint, save_checkpoint,
+                                     save_scale_checkpoint)
+from lapose.model.config import ScaleNetConfig, ablation_config, preset
+from lapose.model.network import build_model
+from lapose.model.precision import forward_context, outputs_to_fp32, resolve_precision
+from lapose.model.scale_net import ScaleNet
 
 logger = logging.getLogger("lapose.training")
 
@@ -44,7 +55,6 @@ LOSS_TERMS = ("total", "rotation", "translation", "size", "point_matching", "coo
 @dataclass(frozen=True)
 class OptimConfig:
     """Ranger-style optimiser and the flat-then-cosine schedule (official values as defaults)."""
-
     lr: float = 1e-3
     betas: tuple[float, float] = (0.95, 0.999)
     eps: float = 1e-5
@@ -121,8 +131,6 @@ class TrainConfig:
 # ------------------------------------------------------------------------------------------
 def build_optimizer(params, config: OptimConfig) -> torch.optim.Optimizer:
     """timm RAdam wrapped in timm Lookahead (the Ranger 2020 recipe without its own weight decay)."""
-    from timm.optim import Lookahead, RAdam
-
     base = RAdam(params, lr=config.lr, betas=config.betas, eps=config.eps, weight_decay=0.0)
     return Lookahead(base, alpha=config.lookahead_alpha, k=config.lookahead_k)
 
@@ -156,14 +164,11 @@ def lr_factor(step: int, total_steps: int, config: OptimConfig) -> float:
 # ------------------------------------------------------------------------------------------
 def atomic_torch_save(obj, path: str | os.PathLike) -> None:
     """``torch.save`` through :func:`lapose.formats.atomic.atomic_write` (temp sibling, then ``os.replace``)."""
-    from lapose.formats.atomic import atomic_write
-
     atomic_write(path, lambda handle: torch.save(obj, handle))
 
 
 class CsvLog:
     """``log.csv`` with a fixed header; on resume, rows after the resumed step are dropped."""
-
     def __init__(self, path: Path, fields: list[str], keep_until_step: int | None) -> None:
         self.path, self.fields = path, fields
         rows = []
@@ -204,8 +209,6 @@ def pose_losses(model, batch: dict, precision: str = "fp32") -> dict[str, torch.
 
     ``precision`` applies to the network forward only; the outputs are cast to fp32 before the
     losses (:mod:`lapose.model.precision`)."""
-    from lapose.losses import PoseTargets, lapose_loss
-    from lapose.model.precision import forward_context, outputs_to_fp32
 
     cfg = model.config
     with forward_context(batch["coord2d"].device, precision):
@@ -233,8 +236,6 @@ def evaluate_loss(model, batch: dict) -> dict[str, float]:
 
 def scale_losses(net, batch: dict, precision: str = "fp32") -> dict[str, torch.Tensor]:
     """L1 between the predicted diagonal and d·‖size/d‖ (metres); the L1 is taken in fp32."""
-    from lapose.model.precision import forward_context
-
     with forward_context(batch["cat_index"].device, precision):
         pred = net(batch["scale_crop"], batch["scale_full"], batch["cat_index"], batch["box_wh"])
     pred = pred.float()
@@ -250,7 +251,6 @@ def scale_losses(net, batch: dict, precision: str = "fp32") -> dict[str, torch.T
 @dataclass
 class TrainResult:
     """What a finished (or stopped) run reports."""
-
     out: str
     steps: int
     epochs_done: int
@@ -265,7 +265,6 @@ class TrainResult:
 
 class _Run:
     """The shared epoch/step loop of both trainers."""
-
     def __init__(self, config: TrainConfig, net: torch.nn.Module, sample: SampleConfig,
                  loss_fn: Callable[[torch.nn.Module, dict, str], dict], terms: tuple[str, ...], kind: str) -> None:
         self.config, self.net, self.loss_fn, self.terms, self.kind = config, net, loss_fn, terms, kind
@@ -273,7 +272,6 @@ class _Run:
             raise ValueError(f"batch_size must be >= 2 (BatchNorm in the size head), got {config.batch_size}")
         if config.epochs < 1:
             raise ValueError(f"epochs must be >= 1, got {config.epochs}")
-        from lapose.model.precision import resolve_precision
 
         #: The precision the steps run at (``auto`` resolved for this run's device).
         self.precision = resolve_precision(config.precision, resolve_device(config.device))
@@ -299,7 +297,6 @@ class _Run:
     def loader(self, epoch: int):
         """The DataLoader of ``epoch``.  One loader serves every epoch (its workers stay alive; the
         epoch travels with each index) unless the sources are re-read every epoch."""
-        from torch.utils.data import DataLoader
 
         if self.config.refresh_sources and epoch > 0:
             self.dataset = NocsInstanceDataset(self.config.sources, self.sample_config, seed=self.config.seed)
@@ -356,7 +353,6 @@ class _Run:
             if last.exists():
                 raise FileExistsError(f"{self.out} already holds a run (last.pt); use --resume to continue it or "
                                       "choose another --out")
-        from lapose.formats.atomic import atomic_write_json
 
         atomic_write_json(self.out / "train_config.json", cfg.to_dict())
         fields = ["step", "epoch", "lr", *self.terms, "samples_per_s"]
@@ -445,7 +441,6 @@ class _Run:
     def _bar(self, epoch: int):
         if not self.config.progress:
             return None
-        from tqdm import tqdm
 
         return tqdm(total=min(self.steps_per_epoch, self.total_steps), desc=f"{self.kind} epoch {epoch + 1}/"
                     f"{self.config.epochs}", unit="step", dynamic_ncols=True, leave=True)
@@ -453,10 +448,6 @@ class _Run:
 
 def build_training_model(config: TrainConfig):
     """The network of ``config.preset`` (and ablation row), with local stream weights and ``--init``."""
-    from lapose.model.checkpoint import checkpoint_config, load_into
-    from lapose.model.config import ablation_config, preset
-    from lapose.model.network import build_model
-
     model_cfg = ablation_config(config.ablation, config.preset) if config.ablation else preset(config.preset)
     if config.init and not config.ablation:
         # Fine-tuning keeps the checkpoint's architecture (it may differ from today's preset
@@ -490,8 +481,6 @@ def build_training_model(config: TrainConfig):
 
 def train(config: TrainConfig) -> TrainResult:
     """Train the pose network; writes ``OUT/model.pt`` (see the module docstring)."""
-    from lapose.model.checkpoint import save_checkpoint
-
     model = build_training_model(config)
     sample = SampleConfig.for_model(model.config, train=config.dzi, augment=config.augment)
     run = _Run(config, model, sample, pose_losses, LOSS_TERMS, "pose")
@@ -515,10 +504,6 @@ def train(config: TrainConfig) -> TrainResult:
 
 def train_scale(config: TrainConfig, image_size: int | None = None) -> TrainResult:
     """Train the scale net of ``config.preset``; writes ``OUT/scale.pt`` (a scale-net checkpoint)."""
-    from lapose.model.checkpoint import load_scale_checkpoint, save_scale_checkpoint
-    from lapose.model.config import ScaleNetConfig, preset
-    from lapose.model.scale_net import ScaleNet
-
     base = preset(config.preset).scale_net
     net_cfg = base if image_size is None else dataclasses.replace(base, img_size=int(image_size))
     torch.manual_seed(config.seed)
@@ -545,6 +530,5 @@ def _provenance(config: TrainConfig, run: _Run) -> dict:
 
 
 def _write_summary(out: str, result: TrainResult) -> None:
-    from lapose.formats.atomic import atomic_write_json
 
     atomic_write_json(Path(out) / "summary.json", dataclasses.asdict(result))
