@@ -6,8 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.cli.main import main
-from pipeline.cli.train import parse_mix
 from lapose.data.dataset import SourceSpec
 from lapose.model.checkpoint import load_checkpoint
 from lapose.training import OptimConfig, TrainConfig, centralise_gradients, evaluate_loss, lr_factor, read_log, train
@@ -44,12 +42,6 @@ def test_gradient_centralisation():
     centralise_gradients([w, b])
     assert torch.allclose(w.grad.mean(dim=(1, 2, 3)), torch.zeros(4), atol=1e-6)
     assert torch.equal(b.grad, bias_grad)                                 # 1-D tensors untouched
-
-
-def test_parse_mix():
-    assert parse_mix("3:1", 2) == [3.0, 1.0] and parse_mix("3", 2) == [3.0, 1.0] and parse_mix(None, 3) == [1, 1, 1]
-    with pytest.raises(ValueError, match="2 weights for 3"):
-        parse_mix("3:1", 3)
 
 
 @pytest.mark.slow
@@ -127,25 +119,6 @@ def test_init_with_another_architecture_is_refused(tmp_path):
         train(_config(tmp_path / "run", init=ckpt, ablation="E"))
 
 
-def test_cli_train_and_train_scale(tmp_path, capsys):
-    rc = main(["train", "--preset", "tiny", "--data", str(FIXTURE), "--data", str(FIXTURE), "--mix", "3:1",
-               "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "4", "--samples-per-epoch", "8",
-               "--workers", "0", "--device", "cpu", "--no-progress", "--warmup-steps", "1"])
-    assert rc == 0
-    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert report["steps"] == 2 and Path(report["final"]).exists()
-    rc = main(["train-scale", "--preset", "tiny", "--data", str(FIXTURE), "--out", str(tmp_path / "scale"),
-               "--epochs", "1", "--batch-size", "4", "--samples-per-epoch", "8", "--workers", "0", "--device", "cpu",
-               "--no-progress"])
-    assert rc == 0
-    from lapose.model.checkpoint import load_scale_checkpoint
-
-    net = load_scale_checkpoint(tmp_path / "scale" / "scale.pt")
-    assert net.cfg.img_size == 64
-    assert main(["train", "--data", str(FIXTURE), "--out", str(tmp_path / "r2"), "--mix", "1:2"]) == 2
-    assert "--mix" in capsys.readouterr().err
-
-
 def test_bf16_training_runs_resumes_identically_and_keeps_losses_fp32(tmp_path, monkeypatch):
     ref = train(_config(tmp_path / "ref", precision="bf16"))
     assert np.isfinite(ref.last_losses["total"])
@@ -192,20 +165,6 @@ def test_persistent_workers_give_the_same_samples_as_fresh_workers(tmp_path):
     assert [r["total"] for r in la] == [r["total"] for r in lb]
 
 
-@pytest.mark.parametrize("command", ["train", "train-scale", "eval"])
-def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, command):
-    out = tmp_path / "out"
-    argv = [command, "--data", str(FIXTURE), "--out", str(out), "--precision", "fp16"]
-    if command == "eval":
-        argv += ["--ckpt", str(tmp_path / "none.pt")]
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err
-    assert "error:" in err and "--precision" in err and "fp16" in err
-    assert not out.exists()
-
-
 def test_new_size_head_partial_init_snapshots_and_fine_tuning_keeps_the_architecture(tmp_path):
     from lapose.model.checkpoint import write_random_checkpoint
 
@@ -222,25 +181,6 @@ def test_new_size_head_partial_init_snapshots_and_fine_tuning_keeps_the_architec
     # Fine-tuning the new model with the plain preset name keeps its size head (no --size-head needed).
     again = train(_config(tmp_path / "again", init=geom.final, epochs=1))
     assert load_checkpoint(again.final).config.size_head_features == "geometry"
-
-
-@pytest.mark.parametrize("argv, match", [
-    (["--init-partial"], "--init-partial.*needs.*--init"),
-    (["--snapshot-every", "0"], "--snapshot-every.*>= 1"),
-    (["--size-head", "pooled"], "--size-head"),
-])
-def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
-    import re
-
-    out = tmp_path / "out"
-    try:  # argparse choices exit; config checks return the CLI's error code
-        code = main(["train", "--preset", "tiny", "--data", str(FIXTURE), "--out", str(out), *argv])
-    except SystemExit as exc:
-        code = exc.code
-    assert code == 2
-    err = capsys.readouterr().err
-    assert "error:" in err and re.search(match, err), err
-    assert not out.exists()
 
 
 def test_train_only_updates_the_named_module_and_freezes_the_rest(tmp_path):

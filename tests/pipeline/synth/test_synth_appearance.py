@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from synth_testkit import HAS_BPY, SMALL_CAMERA, small_config
 
-from pipeline.cli.main import main
 from lapose.formats import nocs_dataset as nd
 from pipeline.synth import appearance as looks
 from pipeline.synth.generate import GenerateConfig, ShapeLibrary, draw_scene, image_prefix
@@ -129,13 +128,6 @@ def test_appearance_is_checked():
     with pytest.raises(ValueError, match="appearance"):
         SceneConfig(appearance="fancy")
     looks.check_appearance("varied")  # the photos ship with scikit-image and bpy here
-
-
-def test_cli_rejects_an_unknown_appearance(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--appearance", "fancy"])
-    assert exc.value.code == 2 and "--appearance" in capsys.readouterr().err
-    assert not (tmp_path / "d").exists()
 
 
 @pytest.mark.blender

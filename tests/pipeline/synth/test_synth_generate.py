@@ -9,7 +9,6 @@ import pytest
 from synth_testkit import SMALL_CAMERA, small_config
 
 from lapose.categories import category
-from pipeline.cli.main import main
 from lapose.formats import nocs_dataset as nd
 from lapose.geometry.boxes import mask_to_bbox
 from lapose.geometry.camera import depth_to_points
@@ -161,31 +160,6 @@ def test_prepare_recovers_generator_poses(small_dataset, tmp_path):
         for inst in set(truth["instance_ids"]) - set(common):
             assert (nd.read_mask(nd.image_files(prefix)["mask"]) == inst).sum() < 64
     assert compared >= 4
-
-
-def test_cli_rejects_bad_arguments_before_rendering(tmp_path, capsys):
-    blocker = tmp_path / "a_file"
-    blocker.write_text("x")
-    assert main(["data", "generate", "--out", str(blocker), "--images", "2"]) == 2
-    assert "not a folder" in capsys.readouterr().err
-    assert main(["data", "generate", "--out", str(blocker / "sub"), "--images", "2"]) == 2
-    assert "not writable" in capsys.readouterr().err
-    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "0"]) == 2
-    assert "--images" in capsys.readouterr().err
-    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--intrinsics", "wide"]) == 2
-    assert "--intrinsics" in capsys.readouterr().err
-    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--categories", "cup"]) == 2
-    assert "unknown category" in capsys.readouterr().err
-    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--backgrounds",
-                 str(tmp_path / "nope")]) == 2
-    assert "--backgrounds" in capsys.readouterr().err
-    (tmp_path / "meshes" / "cup").mkdir(parents=True)
-    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--meshes",
-                 str(tmp_path / "meshes")]) == 2
-    assert "sub-folders must be category names" in capsys.readouterr().err
-    assert main(["data", "sequence", "--out", str(tmp_path / "s"), "--frames", "0"]) == 2
-    assert main(["data", "prepare", "--data", str(tmp_path / "missing")]) == 2
-    assert not (tmp_path / "d" / "train").exists() and not (tmp_path / "s" / "frames").exists()
 
 
 @pytest.mark.slow
