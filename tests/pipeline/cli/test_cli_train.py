@@ -54,6 +54,7 @@ def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, comm
     (["--init-partial"], "--init-partial.*needs.*--init"),
     (["--snapshot-every", "0"], "--snapshot-every.*>= 1"),
     (["--size-head", "pooled"], "--size-head"),
+    (["--train-only", "size_heads"], "--train-only.*no module 'size_heads'"),
 ])
 def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
     import re
