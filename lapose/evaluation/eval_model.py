@@ -20,7 +20,7 @@ import io
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -195,17 +195,23 @@ def plot_uncertainty(path: str | os.PathLike, items: list[dict], dpi: int = 110)
 # ------------------------------------------------------------------------------------------
 # The evaluation
 # ------------------------------------------------------------------------------------------
-def evaluate_model(config: EvalConfig) -> dict:
-    """Run the model of ``config.ckpt`` on ``config.data`` and write everything into ``config.out``."""
-    import torch
+@dataclass
+class _EvalTally:
+    """What the loop over test images collects: NOCS records, counts and timings (seconds)."""
 
+    records: list = field(default_factory=list)
+    baseline_records: list = field(default_factory=list)
+    vis_items: list = field(default_factory=list)
+    n_objects: int = 0
+    pnp_failures: int = 0
+    model_seconds: float = 0.0
+    pnp_seconds: float = 0.0
+
+
+def _load_models(config: EvalConfig, device):
+    """The pose network (eval mode) and the scale net (``None`` when there is none)."""
     from lapose.model.checkpoint import load_checkpoint, load_scale_checkpoint
 
-
-    check_output_folder(config.out, "--out")  # before the model loads: a bad --out is a user error, not a late crash
-    if not Path(config.data).is_dir():
-        raise FileNotFoundError(f"--data {config.data!r} is not a folder (expected a NOCS-layout dataset root)")
-    device = resolve_device(config.device)
     loaded = load_checkpoint(config.ckpt, device=device)
     model = loaded.model.eval()
     scale_net = (load_scale_checkpoint(config.scale_ckpt, device=device) if config.scale_ckpt
@@ -213,132 +219,185 @@ def evaluate_model(config: EvalConfig) -> dict:
     if scale_net is None and model.config.scale_agnostic:
         logger.warning("no scale net: metric poses use the category mean diagonal (the normalised metrics are "
                        "unaffected)")
-    out = Path(config.out)
-    source = NocsSource(SourceSpec(root=config.data, split=config.split, frame_size=config.frame_size))
-    sample_cfg = SampleConfig.for_model(model.config, train=False, augment=False,
-                                        scale_size=scale_net.cfg.img_size if scale_net is not None else None)
-    dets = None
-    if config.detections != "gt":
-        dets = detections_by_image(read_detections(config.detections), source.prefixes, str(source.root))
-        if not dets:
-            raise ValueError(f"no detection record of {config.detections} matches an image of {config.data} "
-                             "(matched on the image_path suffix, e.g. test/00000/0000)")
-    out.mkdir(parents=True, exist_ok=True)
-    stream = "conv" if model.config.uses_conv else "dino"
-    pnp_cfg = PnPConfig()
-    records, baseline_records, vis_items = [], [], []
-    n_objects, pnp_failures, model_seconds, pnp_seconds = 0, 0, 0.0, 0.0
-    start = time.perf_counter()
-    bar = None
-    if config.progress:
-        bar = tqdm(total=config.limit or len(source.prefixes), desc="eval", unit="img", dynamic_ncols=True)
-    for test in iter_test_images(source, limit=config.limit):
-        frame = test.frame
-        # detections: (class_id, bbox, mask, score) in the (resampled) frame
-        if dets is None:
-            samples = [make_sample(frame, row, sample_cfg, None, source, bool(hv))
-                       for row, hv in zip(test.rows, test.handle_visibility)]
-            scores = None          # ground-truth masks: the pose's own confidence ranks it (below)
-            det_boxes = test.bboxes
-        else:
-            rec = dets.get(test.image)
-            if rec is None:
-                samples, scores, det_boxes = [], np.zeros(0), np.zeros((0, 4), np.int64)
-            else:
-                rgb = frame.rgb
-                if frame.scale != 1.0:
-                    rgb = cv2.resize(rgb, (frame.intrinsics.width, frame.intrinsics.height),
-                                     interpolation=cv2.INTER_LINEAR)
-                masks = np.asarray(rec["pred_masks"]).astype(bool)
-                det_boxes = np.asarray(rec["pred_bboxes"], np.int64).reshape(-1, 4)
-                scores = np.asarray(rec["pred_scores"], np.float64).reshape(-1)
-                samples = [detection_sample(rgb, frame.intrinsics.K, det_boxes[j], masks[..., j],
-                                            int(rec["pred_class_ids"][j]), sample_cfg)
-                           for j in range(len(det_boxes))]
-        pred = {"R": [], "t_norm": [], "s_norm": [], "d": [], "confidence": []}
-        maps: dict[str, list] = {}
-        for i in range(0, len(samples), config.batch_size):
-            chunk = samples[i:i + config.batch_size]
-            keys = [k for k in ("rgb_conv", "rgb_dino", "coord2d", "mask", "cat_index", "crop_center", "crop_size",
-                                "box_wh", "K", "scale_crop", "scale_full") if k in chunk[0]]
-            batch = collate([{k: s[k] for k in keys} for s in chunk])
-            tick = time.perf_counter()
-            with torch.no_grad():
-                res = _forward(model, scale_net, batch, device, config.precision)
-            model_seconds += time.perf_counter() - tick
-            for k in pred:
-                pred[k].extend(res[k])
-            for k in ("mu_conv", "mu_dino", "log_var_conv", "log_var_dino"):
-                if k in res:
-                    maps.setdefault(k, []).extend(res[k])
-        n = len(samples)
-        n_objects += n
-        if scores is None:
-            scores = np.asarray(pred["confidence"], np.float64).reshape(-1)
-        class_ids = np.asarray([int(s["class_id"]) for s in samples], np.int64)
-        rts = np.asarray([_rt(pred["R"][j], pred["t_norm"][j] * pred["d"][j], pred["d"][j]) for j in range(n)])
-        common = dict(gt_class_ids=test.class_ids, gt_RTs=test.gt_RTs, gt_scales=test.gt_scales,
-                      gt_handle_visibility=test.handle_visibility, gt_bboxes=test.bboxes,
-                      pred_class_ids=class_ids, pred_scores=scores, pred_scales=np.asarray(pred["s_norm"]).reshape(-1, 3),
-                      pred_bboxes=det_boxes, image_path=os.path.relpath(frame.prefix, str(source.root)))
-        records.append(make_record(pred_RTs=rts.reshape(-1, 4, 4), **common))
-        if config.baseline:
-            brts = []
-            tick = time.perf_counter()
-            for j in range(n):
-                sol = solve_pnp_ransac(maps[f"mu_{stream}"][j], samples[j]["mask"], samples[j]["crop_center"],
-                                       float(samples[j]["crop_size"]), samples[j]["K"], pred["d"][j], pnp_cfg)
-                if sol is None:
-                    pnp_failures += 1
-                    brts.append(rts[j])  # no solution: keep the network's pose (counted in the summary)
-                else:
-                    brts.append(_rt(sol[0], sol[1], pred["d"][j]))
-            pnp_seconds += time.perf_counter() - tick
-            baseline_records.append(make_record(pred_RTs=np.asarray(brts).reshape(-1, 4, 4), **common))
-        if len(vis_items) < config.visualise:
-            for j in range(n):
-                if len(vis_items) >= config.visualise:
-                    break
-                item = {"rgb": samples[j].get("rgb_conv", samples[j].get("rgb_dino")), "mask": samples[j]["mask"],
-                        "label": f"{CATEGORIES[int(class_ids[j]) - 1]} · {Path(frame.prefix).name}"}
-                for k in ("nocs", "mask_gt"):
-                    if k in samples[j]:
-                        item[k] = samples[j][k]
-                for k, v in maps.items():
-                    item[k] = v[j]
-                vis_items.append(item)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    if not records:
-        raise ValueError(f"{config.data}: no test image with a labelled instance in {config.split}_list.txt")
-    total_seconds = time.perf_counter() - start
+    return model, scale_net
 
-    write_results(out / "results.pkl", records)
-    metrics, curves = evaluate_results(records, return_curves=True)
+
+def _read_detections(config: EvalConfig, source: NocsSource) -> dict | None:
+    """Detection records by test image, or ``None`` for ground-truth masks (``config.detections == "gt"``)."""
+    if config.detections == "gt":
+        return None
+    dets = detections_by_image(read_detections(config.detections), source.prefixes, str(source.root))
+    if not dets:
+        raise ValueError(f"no detection record of {config.detections} matches an image of {config.data} "
+                         "(matched on the image_path suffix, e.g. test/00000/0000)")
+    return dets
+
+
+def _image_samples(test, dets: dict | None, sample_cfg: SampleConfig, source: NocsSource):
+    """Crops of one test image: ``(samples, scores, boxes)``; ``scores`` is ``None`` for ground-truth masks
+    (the pose's own confidence ranks them).  Detections are (class_id, bbox, mask, score) in the
+    (resampled) frame."""
+    frame = test.frame
+    if dets is None:
+        samples = [make_sample(frame, row, sample_cfg, None, source, bool(hv))
+                   for row, hv in zip(test.rows, test.handle_visibility)]
+        return samples, None, test.bboxes
+    rec = dets.get(test.image)
+    if rec is None:
+        return [], np.zeros(0), np.zeros((0, 4), np.int64)
+    rgb = frame.rgb
+    if frame.scale != 1.0:
+        rgb = cv2.resize(rgb, (frame.intrinsics.width, frame.intrinsics.height), interpolation=cv2.INTER_LINEAR)
+    masks = np.asarray(rec["pred_masks"]).astype(bool)
+    det_boxes = np.asarray(rec["pred_bboxes"], np.int64).reshape(-1, 4)
+    scores = np.asarray(rec["pred_scores"], np.float64).reshape(-1)
+    samples = [detection_sample(rgb, frame.intrinsics.K, det_boxes[j], masks[..., j],
+                                int(rec["pred_class_ids"][j]), sample_cfg)
+               for j in range(len(det_boxes))]
+    return samples, scores, det_boxes
+
+
+def _predict(model, scale_net, samples: list, config: EvalConfig, device, tally: _EvalTally):
+    """Run the network over ``samples`` in batches: per-object predictions and NOCS/variance maps."""
+    import torch
+
+    pred = {"R": [], "t_norm": [], "s_norm": [], "d": [], "confidence": []}
+    maps: dict[str, list] = {}
+    for i in range(0, len(samples), config.batch_size):
+        chunk = samples[i:i + config.batch_size]
+        keys = [k for k in ("rgb_conv", "rgb_dino", "coord2d", "mask", "cat_index", "crop_center", "crop_size",
+                            "box_wh", "K", "scale_crop", "scale_full") if k in chunk[0]]
+        batch = collate([{k: s[k] for k in keys} for s in chunk])
+        tick = time.perf_counter()
+        with torch.no_grad():
+            res = _forward(model, scale_net, batch, device, config.precision)
+        tally.model_seconds += time.perf_counter() - tick
+        for k in pred:
+            pred[k].extend(res[k])
+        for k in ("mu_conv", "mu_dino", "log_var_conv", "log_var_dino"):
+            if k in res:
+                maps.setdefault(k, []).extend(res[k])
+    return pred, maps
+
+
+def _pnp_baseline_rts(samples: list, pred: dict, maps: dict, rts: np.ndarray, stream: str, pnp_cfg: PnPConfig,
+                      tally: _EvalTally) -> np.ndarray:
+    """PnP-RANSAC poses from the network's NOCS maps (4x4 each); a failure keeps the network's pose."""
+    brts = []
+    tick = time.perf_counter()
+    for j in range(len(samples)):
+        sol = solve_pnp_ransac(maps[f"mu_{stream}"][j], samples[j]["mask"], samples[j]["crop_center"],
+                               float(samples[j]["crop_size"]), samples[j]["K"], pred["d"][j], pnp_cfg)
+        if sol is None:
+            tally.pnp_failures += 1
+            brts.append(rts[j])  # no solution: keep the network's pose (counted in the summary)
+        else:
+            brts.append(_rt(sol[0], sol[1], pred["d"][j]))
+    tally.pnp_seconds += time.perf_counter() - tick
+    return np.asarray(brts).reshape(-1, 4, 4)
+
+
+def _collect_visuals(samples: list, class_ids: np.ndarray, maps: dict, frame, limit: int, vis_items: list) -> None:
+    """Append crops and maps for the uncertainty figures until ``limit`` objects are collected."""
+    for j in range(len(samples)):
+        if len(vis_items) >= limit:
+            break
+        item = {"rgb": samples[j].get("rgb_conv", samples[j].get("rgb_dino")), "mask": samples[j]["mask"],
+                "label": f"{CATEGORIES[int(class_ids[j]) - 1]} · {Path(frame.prefix).name}"}
+        for k in ("nocs", "mask_gt"):
+            if k in samples[j]:
+                item[k] = samples[j][k]
+        for k, v in maps.items():
+            item[k] = v[j]
+        vis_items.append(item)
+
+
+def _evaluate_image(test, model, scale_net, dets, sample_cfg, source, config: EvalConfig, device, pnp_cfg,
+                    tally: _EvalTally) -> None:
+    """Poses of one test image as NOCS records (network and, with ``config.baseline``, PnP-RANSAC)."""
+    frame = test.frame
+    samples, scores, det_boxes = _image_samples(test, dets, sample_cfg, source)
+    pred, maps = _predict(model, scale_net, samples, config, device, tally)
+    n = len(samples)
+    tally.n_objects += n
+    if scores is None:
+        scores = np.asarray(pred["confidence"], np.float64).reshape(-1)
+    class_ids = np.asarray([int(s["class_id"]) for s in samples], np.int64)
+    rts = np.asarray([_rt(pred["R"][j], pred["t_norm"][j] * pred["d"][j], pred["d"][j]) for j in range(n)])
+    common = dict(gt_class_ids=test.class_ids, gt_RTs=test.gt_RTs, gt_scales=test.gt_scales,
+                  gt_handle_visibility=test.handle_visibility, gt_bboxes=test.bboxes,
+                  pred_class_ids=class_ids, pred_scores=scores, pred_scales=np.asarray(pred["s_norm"]).reshape(-1, 3),
+                  pred_bboxes=det_boxes, image_path=os.path.relpath(frame.prefix, str(source.root)))
+    tally.records.append(make_record(pred_RTs=rts.reshape(-1, 4, 4), **common))
+    if config.baseline:
+        stream = "conv" if model.config.uses_conv else "dino"
+        brts = _pnp_baseline_rts(samples, pred, maps, rts, stream, pnp_cfg, tally)
+        tally.baseline_records.append(make_record(pred_RTs=brts, **common))
+    if len(tally.vis_items) < config.visualise:
+        _collect_visuals(samples, class_ids, maps, frame, config.visualise, tally.vis_items)
+
+
+def _write_outputs(out: Path, tally: _EvalTally, baseline: bool):
+    """results.pkl, metrics, AP curves, the baseline's files and the uncertainty figures in ``out``:
+    ``(metrics, baseline_metrics or None, written files by key)``."""
+    write_results(out / "results.pkl", tally.records)
+    metrics, curves = evaluate_results(tally.records, return_curves=True)
     write_metrics(out, metrics, curves)
     written = {"results": str(out / "results.pkl"), "metrics": str(out / "metrics.json")}
-    baselines = {}
-    if config.baseline:
+    baselines, bmetrics = {}, None
+    if baseline:
         bdir = out / "baseline_pnp"
-        write_results(bdir / "results.pkl", baseline_records)
-        bmetrics, bcurves = evaluate_results(baseline_records, return_curves=True)
+        write_results(bdir / "results.pkl", tally.baseline_records)
+        bmetrics, bcurves = evaluate_results(tally.baseline_records, return_curves=True)
         write_metrics(bdir, bmetrics, bcurves, plots=True)
         baselines["PnP-RANSAC"] = bcurves
         written["baseline_metrics"] = str(bdir / "metrics.json")
     for i, path in enumerate(plot_ap_curves(curves, out, label="LaPose (learned PnP)", baselines=baselines)):
         written[f"curves_png_{i}"] = str(path)
-    for i in range(0, len(vis_items), 4):
-        path = plot_uncertainty(out / f"uncertainty_{i // 4:02d}.png", vis_items[i:i + 4])
+    for i in range(0, len(tally.vis_items), 4):
+        path = plot_uncertainty(out / f"uncertainty_{i // 4:02d}.png", tally.vis_items[i:i + 4])
         written[f"uncertainty_{i // 4:02d}"] = str(path)
+    return metrics, bmetrics, written
+
+
+def evaluate_model(config: EvalConfig) -> dict:
+    """Run the model of ``config.ckpt`` on ``config.data`` and write everything into ``config.out``."""
+    check_output_folder(config.out, "--out")  # before the model loads: a bad --out is a user error, not a late crash
+    if not Path(config.data).is_dir():
+        raise FileNotFoundError(f"--data {config.data!r} is not a folder (expected a NOCS-layout dataset root)")
+    device = resolve_device(config.device)
+    model, scale_net = _load_models(config, device)
+    out = Path(config.out)
+    source = NocsSource(SourceSpec(root=config.data, split=config.split, frame_size=config.frame_size))
+    sample_cfg = SampleConfig.for_model(model.config, train=False, augment=False,
+                                        scale_size=scale_net.cfg.img_size if scale_net is not None else None)
+    dets = _read_detections(config, source)
+    out.mkdir(parents=True, exist_ok=True)
+    pnp_cfg = PnPConfig()
+    tally = _EvalTally()
+    start = time.perf_counter()
+    bar = None
+    if config.progress:
+        bar = tqdm(total=config.limit or len(source.prefixes), desc="eval", unit="img", dynamic_ncols=True)
+    for test in iter_test_images(source, limit=config.limit):
+        _evaluate_image(test, model, scale_net, dets, sample_cfg, source, config, device, pnp_cfg, tally)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    if not tally.records:
+        raise ValueError(f"{config.data}: no test image with a labelled instance in {config.split}_list.txt")
+    total_seconds = time.perf_counter() - start
+
+    metrics, bmetrics, written = _write_outputs(out, tally, config.baseline)
+    n_objects, records = tally.n_objects, tally.records
     summary = {
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()},
         "device": str(device), "images": len(records), "objects": n_objects,
         "ground_truths": int(sum(len(r["gt_class_ids"]) for r in records)),
-        "model_seconds": model_seconds, "objects_per_s_model": n_objects / max(model_seconds, 1e-9),
+        "model_seconds": tally.model_seconds, "objects_per_s_model": n_objects / max(tally.model_seconds, 1e-9),
         "total_seconds": total_seconds, "objects_per_s_total": n_objects / max(total_seconds, 1e-9),
-        "pnp_failures": pnp_failures, "pnp_seconds": pnp_seconds, "files": written,
+        "pnp_failures": tally.pnp_failures, "pnp_seconds": tally.pnp_seconds, "files": written,
         "norm_mAP": metrics["norm"]["mAP"], "abs_mAP": metrics["abs"]["mAP"],
     }
     if config.baseline:
