@@ -57,18 +57,8 @@ def camera_path(prep: PreparedRun, manifest: RunManifest, out: Path) -> tuple[Sf
     return result, reused, ""
 
 
-def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info: ModelInfo, estimator: Estimator,
-                sfm: SfmResult | None = None, sfm_reused: bool = False, skip_reason: str = "--fuse off",
-                ) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]], fusion.FusionOutcome]:
-    """Tracking, per-track scale, smoothing and sequence fusion over the cached frames → one FramePoses per frame.
-
-    Detections whose category the track vote changed are posed again by ``estimator`` with the
-    track's category (the pose network is category-aware).  Also returns the NOCS pass-through
-    fields per frame, per frame the cache index of each written instance (instances are written
-    sorted by track id), and the fusion outcome (world + report; ``sfm`` None: no fusion,
-    ``skip_reason`` says why).
-    """
-    cfg = prep.config
+def _load_cached_frames(prep: PreparedRun, manifest: RunManifest, out: Path) -> dict:
+    """The per-frame caches of the frames the manifest marks done; an unreadable cache marks its frame failed."""
     cached = {}
     for r in prep.frames:
         if manifest.is_done(r.index):
@@ -76,7 +66,12 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
                 cached[r.index] = _load_frame_cache(_cache_path(out, r.index), r.index)
             except (OSError, ValueError, KeyError) as exc:  # cache deleted or damaged by hand
                 manifest.mark_failed(r.index, f"cached result unreadable ({exc}); --resume redoes it")
-    done = [r for r in prep.frames if r.index in cached]
+    return cached
+
+
+def _track_frames(done: list, cached: dict, cfg):
+    """Track the cached detections over ``done`` frames: the tracking result and, per track id, its
+    ``(frame index, detection index)`` observations in frame order."""
     step = 4  # masks at 1/4 resolution are plenty for frame-to-frame overlap
     inputs = []
     for r in done:
@@ -85,71 +80,69 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
         inputs.append([TrackInput(int(cid), c.bboxes[i], masks[i], float(c.scores[i]))
                        for i, cid in enumerate(c.class_ids)])
     result = track_objects(inputs, [r.index for r in done], cfg.tracker, cfg.min_score)
-    ids = result.ids
     if any(result.dropped.values()):
         LOG.info("tracking: %d tracks; dropped detections: %s", result.tracks,
                  ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in result.dropped.items() if v))
-
-    # Gather per-track observations in frame order.
     tracks: dict[int, list[tuple[int, int]]] = {}
-    for r, frame_ids in zip(done, ids):
+    for r, frame_ids in zip(done, result.ids):
         for i, tid in enumerate(frame_ids):
             if tid is not None:
                 tracks.setdefault(tid, []).append((r.index, i))
-    relabelled = [(f, i, result.categories[tid]) for tid, obs in tracks.items() for f, i in obs
-                  if int(cached[f].class_ids[i]) != result.categories[tid]]
-    redone = _repose(prep, estimator, cached, relabelled)
-    pose = lambda f, i: redone.get((f, i)) or (cached[f].R[i], cached[f].t_norm[i], cached[f].s_norm[i],  # noqa: E731
-                                               float(cached[f].d[i]), _cached_uncertainty(cached[f], i))
-    # (R, t_norm, s_norm, d, extra, uncertainty, source) per observation
-    poses_by_obs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float, dict, dict, str]] = {}
-    fusion_input: dict[int, tuple[str, list[fusion.Observation]]] = {}
-    track_scales: dict[int, tuple[float, str]] = {}
-    for tid, obs in tracks.items():
-        cat_name = category(result.categories[tid]).name
-        d_frames = np.array([pose(f, i)[3] for f, i in obs])
-        s_frames = np.array([pose(f, i)[2] for f, i in obs])
-        scale = track_scale(tid, cat_name, d_frames, s_frames, cfg.object_sizes, cfg.track_sizes)
-        track_scales[tid] = (scale.d, scale.source)
-        fusion_input[tid] = (cat_name, [fusion.Observation(f, *pose(f, i)[:3], pose(f, i)[3], _sigma2(pose(f, i)[4]))
-                                        for f, i in obs])
-        R = np.array([pose(f, i)[0] for f, i in obs])
-        t_norm = np.array([pose(f, i)[1] for f, i in obs])
-        if cfg.smooth_sigma > 0:
-            R, t_norm = smooth_track(np.array([f for f, _ in obs]), R, t_norm, cfg.smooth_sigma,
-                                     is_symmetric(cat_name))
-        for k, (f, i) in enumerate(obs):
-            if not (np.all(np.isfinite(R[k])) and np.all(np.isfinite(t_norm[k]))):
-                LOG.warning("frame %d: dropping a %s whose predicted pose is not finite", f, cat_name)
-                continue
-            d_frame = pose(f, i)[3]
-            info = {"d_frame": d_frame if np.isfinite(d_frame) else None, "scale_source": scale.source,
-                    "scale_spread": None if not np.isfinite(scale.spread) else round(scale.spread, 6),
-                    "track_frames": scale.frames}
-            detected = int(cached[f].class_ids[i])
-            if detected != result.categories[tid]:
-                info["detected_category"] = category(detected).name  # relabelled by the track's vote
-            poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info, pose(f, i)[4], "model")
+    return result, tracks
 
-    fused = fusion.fuse(cfg.fuse, sfm, sfm_reused, skip_reason, fusion_input, track_scales,
-                        [(r.index, _rel_image(r, out), r.video_frame) for r in prep.frames], cfg.fusion)
-    _apply_fusion(fused, tracks, poses_by_obs)
 
+def _track_poses(tid: int, obs: list[tuple[int, int]], category_id: int, pose, cached: dict, cfg,
+                 poses_by_obs: dict, fusion_input: dict, track_scales: dict) -> None:
+    """One track: its metric scale, its fusion observations and its smoothed per-frame poses
+    (``pose(f, i)`` gives (R, t_norm, s_norm, d, uncertainty) of one observation)."""
+    cat_name = category(category_id).name
+    d_frames = np.array([pose(f, i)[3] for f, i in obs])
+    s_frames = np.array([pose(f, i)[2] for f, i in obs])
+    scale = track_scale(tid, cat_name, d_frames, s_frames, cfg.object_sizes, cfg.track_sizes)
+    track_scales[tid] = (scale.d, scale.source)
+    fusion_input[tid] = (cat_name, [fusion.Observation(f, *pose(f, i)[:3], pose(f, i)[3], _sigma2(pose(f, i)[4]))
+                                    for f, i in obs])
+    R = np.array([pose(f, i)[0] for f, i in obs])
+    t_norm = np.array([pose(f, i)[1] for f, i in obs])
+    if cfg.smooth_sigma > 0:
+        R, t_norm = smooth_track(np.array([f for f, _ in obs]), R, t_norm, cfg.smooth_sigma,
+                                 is_symmetric(cat_name))
+    for k, (f, i) in enumerate(obs):
+        if not (np.all(np.isfinite(R[k])) and np.all(np.isfinite(t_norm[k]))):
+            LOG.warning("frame %d: dropping a %s whose predicted pose is not finite", f, cat_name)
+            continue
+        d_frame = pose(f, i)[3]
+        info = {"d_frame": d_frame if np.isfinite(d_frame) else None, "scale_source": scale.source,
+                "scale_spread": None if not np.isfinite(scale.spread) else round(scale.spread, 6),
+                "track_frames": scale.frames}
+        detected = int(cached[f].class_ids[i])
+        if detected != category_id:
+            info["detected_category"] = category(detected).name  # relabelled by the track's vote
+        poses_by_obs[(f, i)] = (R[k], t_norm[k], scale.s_norm, scale.d, info, pose(f, i)[4], "model")
+
+
+def _failed_frame(prep: PreparedRun, ref, image: str, error: str) -> FramePoses:
+    """The record of a frame without a cached result (intrinsics where the camera can give them)."""
+    try:
+        intr = prep.camera.for_frame(ref.name, ref.index, prep.frame_sizes.get(ref.index, prep.frame_size))
+        K, w, h = intr.K, intr.width, intr.height
+    except ValueError:
+        K, (w, h) = np.eye(3), prep.frame_size
+    return FramePoses(ref.index, image, K, w, h, [], ref.video_frame, extra={"status": "failed", "error": error})
+
+
+def _frame_records(prep: PreparedRun, manifest: RunManifest, out: Path, model_info: ModelInfo, cached: dict,
+                   categories: dict, tracks_ids: dict, poses_by_obs: dict):
+    """One checked FramePoses per frame (instances sorted by track id), the NOCS pass-through fields and the
+    cache index order of the written instances per frame; a frame whose record fails the check is marked failed."""
     frames_out: list[FramePoses] = []
     extras: dict[int, dict] = {}
     orders: dict[int, list[int]] = {}
     failed = manifest.failed()
-    tracks_ids = dict(zip([r.index for r in done], ids))
     for ref in prep.frames:
         image = _rel_image(ref, out)
         if ref.index not in cached:
-            try:
-                intr = prep.camera.for_frame(ref.name, ref.index, prep.frame_sizes.get(ref.index, prep.frame_size))
-                K, w, h = intr.K, intr.width, intr.height
-            except ValueError:
-                K, (w, h) = np.eye(3), prep.frame_size
-            frames_out.append(FramePoses(ref.index, image, K, w, h, [], ref.video_frame,
-                                         extra={"status": "failed", "error": failed.get(ref.index, "not processed")}))
+            frames_out.append(_failed_frame(prep, ref, image, failed.get(ref.index, "not processed")))
             continue
         c = cached[ref.index]
         instances = []
@@ -159,7 +152,7 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
             tid = tracks_ids[ref.index][i]
             R, t_norm, s_norm, d, info, unc, source = poses_by_obs[(ref.index, i)]
             instances.append(PoseInstance(
-                track_id=tid, category=category(result.categories[tid]).name, R=R, t_norm=t_norm, s_norm=s_norm,
+                track_id=tid, category=category(categories[tid]).name, R=R, t_norm=t_norm, s_norm=s_norm,
                 d=d, score=float(np.clip(c.scores[i], 0.0, 1.0)), bbox=c.bboxes[i].astype(np.float64),
                 uncertainty=unc or None, source=source, model=model_info, extra=info))
         record = FramePoses(ref.index, image, c.K, c.hw[1], c.hw[0], instances, ref.video_frame,
@@ -176,6 +169,42 @@ def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info:
         frames_out.append(record)
         if prep.detections is not None:
             extras[ref.index] = prep.detections.extras_for(ref)
+    return frames_out, extras, orders
+
+
+def build_poses(prep: PreparedRun, manifest: RunManifest, out: Path, model_info: ModelInfo, estimator: Estimator,
+                sfm: SfmResult | None = None, sfm_reused: bool = False, skip_reason: str = "--fuse off",
+                ) -> tuple[list[FramePoses], int, dict[int, dict], dict[int, list[int]], fusion.FusionOutcome]:
+    """Tracking, per-track scale, smoothing and sequence fusion over the cached frames → one FramePoses per frame.
+
+    Detections whose category the track vote changed are posed again by ``estimator`` with the
+    track's category (the pose network is category-aware).  Also returns the NOCS pass-through
+    fields per frame, per frame the cache index of each written instance (instances are written
+    sorted by track id), and the fusion outcome (world + report; ``sfm`` None: no fusion,
+    ``skip_reason`` says why).
+    """
+    cfg = prep.config
+    cached = _load_cached_frames(prep, manifest, out)
+    done = [r for r in prep.frames if r.index in cached]
+    result, tracks = _track_frames(done, cached, cfg)
+    relabelled = [(f, i, result.categories[tid]) for tid, obs in tracks.items() for f, i in obs
+                  if int(cached[f].class_ids[i]) != result.categories[tid]]
+    redone = _repose(prep, estimator, cached, relabelled)
+    pose = lambda f, i: redone.get((f, i)) or (cached[f].R[i], cached[f].t_norm[i], cached[f].s_norm[i],  # noqa: E731
+                                               float(cached[f].d[i]), _cached_uncertainty(cached[f], i))
+    # (R, t_norm, s_norm, d, extra, uncertainty, source) per observation
+    poses_by_obs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, float, dict, dict, str]] = {}
+    fusion_input: dict[int, tuple[str, list[fusion.Observation]]] = {}
+    track_scales: dict[int, tuple[float, str]] = {}
+    for tid, obs in tracks.items():
+        _track_poses(tid, obs, result.categories[tid], pose, cached, cfg, poses_by_obs, fusion_input, track_scales)
+
+    fused = fusion.fuse(cfg.fuse, sfm, sfm_reused, skip_reason, fusion_input, track_scales,
+                        [(r.index, _rel_image(r, out), r.video_frame) for r in prep.frames], cfg.fusion)
+    _apply_fusion(fused, tracks, poses_by_obs)
+    tracks_ids = dict(zip([r.index for r in done], result.ids))
+    frames_out, extras, orders = _frame_records(prep, manifest, out, model_info, cached, result.categories,
+                                                tracks_ids, poses_by_obs)
     return frames_out, len(tracks), extras, orders, fused
 
 
