@@ -166,13 +166,18 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
                                                                                                    "{}")))
 
 
-def checkpoint_config(path: str | os.PathLike) -> ModelConfig:
-    """The :class:`ModelConfig` stored in pose checkpoint ``path`` (no model is built)."""
-    path = os.fspath(path)
+def _read_pose(path: str | os.PathLike) -> dict:
+    """:func:`_read`, refusing anything but a pose checkpoint."""
     obj = _read(path)
     if obj["format"] != POSE_FORMAT:
-        raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
-    return ModelConfig.from_dict(json.loads(obj["config_json"]))
+        raise ValueError(f"{os.fspath(path)} has format {obj['format']!r}; expected a pose checkpoint "
+                         f"({POSE_FORMAT!r})")
+    return obj
+
+
+def checkpoint_config(path: str | os.PathLike) -> ModelConfig:
+    """The :class:`ModelConfig` stored in pose checkpoint ``path`` (no model is built)."""
+    return ModelConfig.from_dict(json.loads(_read_pose(path)["config_json"]))
 
 
 def load_into(model: LaPoseNet, path: str | os.PathLike, partial: bool = False) -> list[str]:
@@ -185,9 +190,7 @@ def load_into(model: LaPoseNet, path: str | os.PathLike, partial: bool = False) 
     is refused: that is another model, not a changed head.
     """
     path = os.fspath(path)
-    obj = _read(path)
-    if obj["format"] != POSE_FORMAT:
-        raise ValueError(f"{path} has format {obj['format']!r}; expected a pose checkpoint ({POSE_FORMAT!r})")
+    obj = _read_pose(path)
     mine = architecture_id(model)
     if partial and obj.get("architecture") != mine:
         own = model.state_dict()

@@ -20,6 +20,9 @@ from typing import Literal
 
 Streams = Literal["both", "conv", "dino"]
 VarianceModel = Literal["laplace", "gaussian", "none"]
+SizeHeadFeatures = Literal["both", "conv", "geometry"]
+#: The values of :attr:`ModelConfig.size_head_features` (one list for the config, trainer and CLI).
+SIZE_HEAD_FEATURES: tuple[str, ...] = ("both", "conv", "geometry")
 
 
 @dataclass(frozen=True)
@@ -112,7 +115,7 @@ class ModelConfig:
     #: Size head input: "both" = concatenated global features of the streams present (paper),
     #: "conv" = ConvNeXt features only (official code), "geometry" = a small conv net on the
     #: PnP input maps (μ, C2D, log σ²; ours, :class:`~lapose.model.heads.GeometrySizeHead`).
-    size_head_features: Literal["both", "conv", "geometry"] = "both"
+    size_head_features: SizeHeadFeatures = "both"
     num_categories: int = 6
 
     def __post_init__(self) -> None:
@@ -150,8 +153,8 @@ class ModelConfig:
             raise ValueError(f"variance must be 'laplace', 'gaussian' or 'none', got {self.variance!r}")
         if self.variance_to_pnp and not self.has_variance:
             raise ValueError("variance_to_pnp=True needs a variance model ('laplace' or 'gaussian'), got 'none'")
-        if self.size_head_features not in ("both", "conv", "geometry"):
-            raise ValueError(f"size_head_features must be 'both', 'conv' or 'geometry', got "
+        if self.size_head_features not in SIZE_HEAD_FEATURES:
+            raise ValueError(f"size_head_features must be one of {', '.join(SIZE_HEAD_FEATURES)}, got "
                              f"{self.size_head_features!r}")
         if self.size_head_features == "geometry" and not self.scale_agnostic:
             raise ValueError("size_head_features='geometry' needs scale_agnostic=True (the metric PnP input is "

@@ -60,7 +60,7 @@ class LaPoseNet(nn.Module):
         self.pnp_net = ConvPnP(config.pnp_in_channels, r, h.pnp_channels, h.pnp_groups, tuple(h.pnp_fc),
                                delta_z_init=TYPICAL_DELTA_Z_PX / r)
         if config.size_head_features == "geometry":
-            # Half the PnP trunk's width: the head reads the same maps for 3 numbers, not 9.
+            # Half the PnP trunk's width: the head reads the same maps for a box shape, not a pose.
             width = max(h.pnp_channels // 2, 1)
             self.size_head = GeometrySizeHead(config.pnp_in_channels, r, width, math.gcd(h.pnp_groups, width),
                                               h.size_hidden, config.num_categories)

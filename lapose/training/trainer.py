@@ -39,7 +39,7 @@ from lapose.formats.atomic import atomic_write, atomic_write_json
 from lapose.losses import PoseTargets, lapose_loss
 from lapose.model.checkpoint import (checkpoint_config, load_into, load_scale_checkpoint, save_checkpoint,
                                      save_scale_checkpoint)
-from lapose.model.config import ScaleNetConfig, ablation_config, preset
+from lapose.model.config import SIZE_HEAD_FEATURES, ScaleNetConfig, ablation_config, preset
 from lapose.model.network import build_model
 from lapose.model.precision import forward_context, outputs_to_fp32, resolve_precision
 from lapose.model.scale_net import ScaleNet
@@ -119,8 +119,9 @@ class TrainConfig:
             raise ValueError("init_partial (--init-partial) needs init (--init): a checkpoint to load from")
         if self.snapshot_every is not None and self.snapshot_every < 1:
             raise ValueError(f"snapshot_every (--snapshot-every) must be >= 1 epoch, got {self.snapshot_every}")
-        if self.size_head is not None and self.size_head not in ("both", "conv", "geometry"):
-            raise ValueError(f"size_head (--size-head) must be 'both', 'conv' or 'geometry', got {self.size_head!r}")
+        if self.size_head is not None and self.size_head not in SIZE_HEAD_FEATURES:
+            raise ValueError(f"size_head (--size-head) must be one of {', '.join(SIZE_HEAD_FEATURES)}, got "
+                             f"{self.size_head!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from lapose.model.config import SIZE_HEAD_FEATURES
+
 # Each command imports its implementation when it runs: `lapose --help` 0.14 s, not 0.6 s (docs/architecture.md).
 
 
@@ -82,7 +84,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--init-partial", action="store_true",
                    help="with --init: load the tensors whose name and shape match; new or changed modules (e.g. "
                         "another --size-head) start fresh")
-    p.add_argument("--size-head", choices=("both", "conv", "geometry"), default=None,
+    p.add_argument("--size-head", choices=SIZE_HEAD_FEATURES, default=None,
                    help="size head input: both/conv = pooled stream features (paper/official code), geometry = a "
                         "conv net on the NOCS/PnP maps (default: the preset's or the --init checkpoint's)")
     p.add_argument("--train-only", action="append", default=None, metavar="MODULE",
