@@ -54,6 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--augment", choices=("domain", "none"), default="domain",
                    help="domain: scale/crop jitter, photo backgrounds, colour, hue, grayscale, blur, noise, JPEG "
                         "(default); none: horizontal flips only")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last.pt (written after every finished epoch); "
+                        "pass the same options as the interrupted run")
     t.set_defaults(func=train_detector_command)
 
     e = subparsers.add_parser(
@@ -232,7 +235,7 @@ def train_detector_command(args: argparse.Namespace) -> int:
     cfg = DetectorTrainConfig(data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size,
                               lr=args.lr, image_size=args.image_size, val_fraction=args.val_fraction,
                               max_minutes=args.max_minutes, seed=args.seed, device=args.device, workers=args.workers,
-                              init=args.init, augment=args.augment)
+                              init=args.init, augment=args.augment, resume=args.resume)
     report = train_detector(cfg)
     print(report.text())
     return 0

@@ -5,6 +5,13 @@ the images (chosen by seed) is held out; the report gives COCO box and mask AP o
 (:mod:`.evaluate`, pycocotools), plus precision/recall at the pipeline's default --min-score.  The checkpoint
 (``OUT/detector.pt``, float16 weights) and ``OUT/eval.json`` are written atomically;
 ``OUT/train_log.jsonl`` gets one line per logged step.
+
+After every finished epoch the full training state (weights, optimizer, step, the torch RNG, the
+shuffling generator, the augmentation RNG and the log so far) goes to ``OUT/last.pt``;
+``resume=True`` (``--resume``) continues from it.  A run bounded by ``epochs`` resumes with results
+identical to an uninterrupted one; with ``max_minutes`` the wall time already spent is carried over,
+so the budget and the learning-rate schedule (which follows elapsed time) span the interruption, but
+the exact step at which it ends depends on the machine's speed.
 """
 from __future__ import annotations
 
@@ -18,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from lapose.device import DEFAULT_DEVICE, resolve_device
-from lapose.formats.atomic import atomic_write_bytes, atomic_write_json
+from lapose.formats.atomic import atomic_write, atomic_write_bytes, atomic_write_json
 
 from .augment import DetectorAugConfig
 from .data import DetectionDataset, collate, find_prefixes, split_prefixes
@@ -48,6 +55,8 @@ class DetectorTrainConfig:
     init: str | None = None  # start from this detector checkpoint (its architecture wins over ``model``)
     #: 'domain': domain-randomised augmentation (:mod:`.augment`); 'none': horizontal flips only.
     augment: str = "domain"
+    #: Continue the run in ``out`` from its ``last.pt`` (written after every finished epoch).
+    resume: bool = False
 
 
 @dataclass
@@ -75,40 +84,103 @@ def _seed_worker(_worker_id: int) -> None:
     info.dataset.rng = np.random.default_rng(torch.initial_seed() % 2 ** 32)
 
 
+#: Keys every ``last.pt`` of a detector run holds (see :func:`_training_state`).
+_STATE_KEYS = {"kind", "model", "optimizer", "epoch_done", "step", "seconds", "torch_rng", "shuffle_rng",
+               "augment_rng", "log_lines"}
+
+
+def _check_config(cfg: DetectorTrainConfig) -> None:
+    if cfg.epochs < 1 or cfg.batch_size < 1 or not 0.0 <= cfg.val_fraction < 1.0:
+        raise ValueError("--epochs and --batch-size must be >= 1 and --val-fraction in [0, 1)")
+    if cfg.augment not in ("domain", "none"):
+        raise ValueError(f"--augment must be 'domain' or 'none', got {cfg.augment!r}")
+    last = Path(cfg.out) / "last.pt"
+    if cfg.resume and not last.exists():
+        raise FileNotFoundError(f"--resume: {last} does not exist (no finished epoch to resume from)")
+    if not cfg.resume and last.exists():
+        raise FileExistsError(f"{cfg.out} already holds a detector run (last.pt); use --resume to continue it "
+                              "or choose another --out")
+
+
+def _build_model(cfg: DetectorTrainConfig, device: str):
+    """(model, its DetectorConfig): a fresh Mask R-CNN, or the ``init`` checkpoint's (its architecture wins)."""
+    model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size,
+                                  "max_size": max(cfg.model.max_size, 2 * cfg.image_size)})
+    if cfg.init is None:
+        return build_maskrcnn(model_cfg).to(device), model_cfg
+    model, init_cfg, _ = load_detector_checkpoint(cfg.init, device)
+    model.transform.min_size = (cfg.image_size,)
+    return model, DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size})
+
+
+def _training_state(model, opt, shuffle, dataset, epoch_done: int, step: int, seconds: float,
+                    log_lines: list[str]) -> dict:
+    """Everything :func:`train_detector` needs to continue after ``epoch_done`` epochs (``seconds``: wall time so far)."""
+    import torch
+
+    return {"kind": "detector", "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "optimizer": opt.state_dict(), "epoch_done": epoch_done, "step": step, "seconds": seconds,
+            "torch_rng": torch.get_rng_state(), "shuffle_rng": shuffle.get_state(),
+            "augment_rng": json.dumps(dataset.rng.bit_generator.state), "log_lines": list(log_lines)}
+
+
+def _read_training_state(path: Path) -> dict:
+    """``last.pt`` of a detector run, checked (weights only: a crafted file cannot run code)."""
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - pickle/zip errors of a foreign or damaged file
+        raise ValueError(f"--resume: {path} is not a readable training checkpoint "
+                         f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+    if not isinstance(state, dict) or state.get("kind") != "detector" or not _STATE_KEYS <= set(state):
+        raise ValueError(f"--resume: {path} is not the last.pt of a detector run (expected the keys "
+                         f"{sorted(_STATE_KEYS)})")
+    return state
+
+
+def _restore(state: dict, model, opt, shuffle, dataset) -> None:
+    import torch
+
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    shuffle.set_state(state["shuffle_rng"])
+    dataset.rng.bit_generator.state = json.loads(state["augment_rng"])
+
+
 def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
     """Train, evaluate on the held-out images, write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``."""
     import torch
     from torch.utils.data import DataLoader
 
-    if cfg.epochs < 1 or cfg.batch_size < 1 or not 0.0 <= cfg.val_fraction < 1.0:
-        raise ValueError("--epochs and --batch-size must be >= 1 and --val-fraction in [0, 1)")
-    if cfg.augment not in ("domain", "none"):
-        raise ValueError(f"--augment must be 'domain' or 'none', got {cfg.augment!r}")
+    _check_config(cfg)
     device = str(resolve_device(cfg.device))
     prefixes = find_prefixes(cfg.data)
     train, val = split_prefixes(prefixes, cfg.val_fraction, cfg.seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    state = _read_training_state(last) if cfg.resume else None
     torch.manual_seed(cfg.seed)
-    model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size,
-                                  "max_size": max(cfg.model.max_size, 2 * cfg.image_size)})
-    if cfg.init is not None:
-        model, init_cfg, _ = load_detector_checkpoint(cfg.init, device)
-        model_cfg = DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size})
-        model.transform.min_size = (cfg.image_size,)
-    else:
-        model = build_maskrcnn(model_cfg).to(device)
+    model, model_cfg = _build_model(cfg, device)
 
     augment = DetectorAugConfig() if cfg.augment == "domain" else None
-    loader = DataLoader(DetectionDataset(train, train=True, seed=cfg.seed, augment=augment),
-                        batch_size=cfg.batch_size, shuffle=True,
+    dataset = DetectionDataset(train, train=True, seed=cfg.seed, augment=augment)
+    shuffle = torch.Generator().manual_seed(cfg.seed)
+    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True,
                         collate_fn=collate, num_workers=cfg.workers, worker_init_fn=_seed_worker,
-                        generator=torch.Generator().manual_seed(cfg.seed))
+                        generator=shuffle)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
+    step, start_epoch, log_lines = 0, 0, []
+    if state is not None:
+        _restore(state, model, opt, shuffle, dataset)
+        step, start_epoch, log_lines = int(state["step"]), int(state["epoch_done"]), list(state["log_lines"])
+        LOG.info("resuming %s after epoch %d (step %d)", out, start_epoch, step)
     total = cfg.epochs * max(1, len(loader))
     warmup = min(100, total // 10 + 1)
-    start = time.perf_counter()
+    start = time.perf_counter() - (float(state["seconds"]) if state is not None else 0.0)
 
     def lr_at(step: int) -> float:
         """Linear warm-up, then cosine decay over the run — measured in steps or, with
@@ -119,10 +191,14 @@ def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
         if cfg.max_minutes is not None:
             frac = max(frac, (time.perf_counter() - start) / (60.0 * cfg.max_minutes))
         return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
-    step = 0
-    log_lines = []
-    stop = False
-    for epoch in range(cfg.epochs):
+
+    def out_of_time() -> bool:
+        return cfg.max_minutes is not None and time.perf_counter() - start > 60 * cfg.max_minutes
+
+    stop = out_of_time()
+    for epoch in range(start_epoch, cfg.epochs):
+        if stop:
+            break
         model.train()
         for images, targets in loader:
             images = [im.to(device) for im in images]
@@ -144,11 +220,13 @@ def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
                          "minutes": (time.perf_counter() - start) / 60}
                 log_lines.append(json.dumps(entry))
                 LOG.info("step %d epoch %d loss %.3f", step, epoch, float(loss.detach()))
-            if cfg.max_minutes is not None and time.perf_counter() - start > 60 * cfg.max_minutes:
+            if out_of_time():
                 stop = True
                 break
-        if stop:
-            break
+        if not stop:  # a finished epoch: the state to resume from
+            snapshot = _training_state(model, opt, shuffle, dataset, epoch + 1, step, time.perf_counter() - start,
+                                       log_lines)
+            atomic_write(last, lambda handle: torch.save(snapshot, handle))
     seconds = time.perf_counter() - start
     model.eval()
     ckpt = out / "detector.pt"
