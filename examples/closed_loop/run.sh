@@ -12,6 +12,8 @@
 #   K_PER_SEQ   instances corrected per correction sequence, most uncertain first [4 / 12]
 #   STEPS       fine-tune steps [600 / 60];  TIME_MIN: wall-clock cap of the fine-tune in minutes [15 / 3]
 #   BATCH       fine-tune batch size [16 / 8]
+#   LR          fine-tune peak learning rate [lapose train's default]
+#   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
 #   REPLAY      NOCS-layout training root mixed in (the original training data, e.g. /work/data/bench);
 #               empty: a small replay set is rendered by command + seed (REPLAY_IMAGES [64 / 8] images of the
 #               original training data's generator settings: seed 2024, plain look, 320x240; 0: no replay)
@@ -37,6 +39,8 @@ CORRECT_FUSE=${CORRECT_FUSE:-on}
 DATA=${LOOP_DATA:-$OUT/data}
 REPLAY=${REPLAY:-}
 REPLAY_MIX=${REPLAY_MIX:-1}
+TRAIN_ONLY=${TRAIN_ONLY:-}
+LR=${LR:-}
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
   FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
@@ -105,9 +109,11 @@ if [ -z "$REPLAY" ] && [ "$REPLAY_IMAGES" -gt 0 ]; then
     --intrinsics 295.50625,295.083875,161.0125,121.80542,320,240 --quality balanced --workers 1 --no-progress > /dev/null
 fi
 if [ -n "$REPLAY" ]; then REPLAY_ARGS=(--data "$REPLAY" --mix "1:$REPLAY_MIX"); fi
+TRAIN_ONLY_ARGS=(); for m in $TRAIN_ONLY; do TRAIN_ONLY_ARGS+=(--train-only "$m"); done
+if [ -n "$LR" ]; then TRAIN_ONLY_ARGS+=(--lr "$LR"); fi
 log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
-  --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
+  "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
   --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --precision auto \
   --no-progress | tail -n 1 > "$OUT/train.json"
 

@@ -30,7 +30,8 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": base, "PRESET": "tiny",
            "SCALE": "", "LOOP_DATA": str(tmp_path / "data"), "FRAMES": "2", "OBJECTS": "2",
            "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "3", "STEPS": "2",
-           "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny")}
+           "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny"),
+           "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002"}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -41,6 +42,8 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     assert result["corrections"] >= 1 and result["samples"] >= 1
     assert notes[0]["reviewed_instances"] == result["corrections"]   # per frame: one correction, one instance
     assert result["train"]["steps"] == 2 and (out / "train" / "model.pt").is_file()
+    train_config = json.loads((out / "train" / "train_config.json").read_text())
+    assert train_config["train_only"] == ["pnp_net", "size_head"] and train_config["optim"]["lr"] == 0.002
     assert result["before"]["true_instances"] == result["after"]["true_instances"] >= 1
     # Corrections only in the first half (frame 0); the held-out second half (frame 1) is what is scored.
     assert all(c["frame"] == 0 for n in notes for c in n["corrected"])
