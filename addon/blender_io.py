@@ -502,6 +502,28 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     """
     filepath = os.path.abspath(bpy.path.abspath(filepath))
     frames = poses_format.read_poses(filepath)
+    intr = _one_camera(frames, filepath)
+    root = _ensure_root(scene, filepath)
+    cam_obj = ensure_camera(scene, root)
+    apply_intrinsics(scene, cam_obj.data, intr)
+    cam_obj["lapose_K"] = json.dumps({"K": frames[0].K.tolist(), "width": intr.width, "height": intr.height})
+    cameras, static = _place_camera(root, cam_obj, frames, read_world_for(filepath))
+    scene.frame_start, scene.frame_end = frames[0].frame, frames[-1].frame
+    warnings = _set_footage(scene, root, cam_obj, frames, filepath, with_footage)
+    tracks = _tracks_of(frames, filepath)
+    created, updated, removed = _sync_proxies(scene, root, tracks, proxy_shape, cameras, static,
+                                              (frames[0].frame, frames[-1].frame))
+    # Frame records without instances still matter for export (frame list, image paths).
+    root["lapose_records"] = json.dumps([{k: v for k, v in f.to_json().items() if k != "instances"}
+                                         for f in frames])
+    scene.frame_set(frames[0].frame)
+    return {"frames": len(frames), "tracks": len(tracks), "created": created, "updated": updated,
+            "removed": removed, "world_objects": len(static), "warnings": warnings}
+
+
+def _one_camera(frames: list, filepath: str) -> Intrinsics:
+    """The one camera of a poses file's ``frames``; ``ValueError`` (naming ``filepath``) when there is no
+    frame, a frame index is outside Blender's range, or the image size or K changes between frames."""
     if not frames:
         raise ValueError(f"{filepath} holds no frames")
     beyond = [f.frame for f in frames if not 0 <= f.frame <= BLENDER_MAX_FRAME]
@@ -514,34 +536,47 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     K0 = frames[0].K
     if any(np.abs(f.K - K0).max() > 1e-9 for f in frames):
         raise ValueError(f"{filepath}: K changes between frames; the add-on supports one camera per file")
-    intr = Intrinsics.from_K(K0, frames[0].width, frames[0].height)
+    return Intrinsics.from_K(K0, frames[0].width, frames[0].height)
 
+
+def _ensure_root(scene: bpy.types.Scene, filepath: str) -> bpy.types.Collection:
+    """The scene's LaPose root collection (created and linked when missing), recording ``filepath`` as its source."""
     root = find_root(scene)
     if root is None:
         root = bpy.data.collections.new(ROOT_COLLECTION)
         root[TAG] = "root"
         scene.collection.children.link(root)
     root["lapose_source"] = filepath
-    cam_obj = ensure_camera(scene, root)
-    apply_intrinsics(scene, cam_obj.data, intr)
-    cam_obj["lapose_K"] = json.dumps({"K": K0.tolist(), "width": intr.width, "height": intr.height})
-    world = read_world_for(filepath)
+    return root
+
+
+def _place_camera(root: bpy.types.Collection, cam_obj: bpy.types.Object, frames: list,
+                  world) -> tuple[dict[int, np.ndarray], dict]:
+    """Key the camera along ``world``'s solved path, or (``world`` None) put it back at the fixed
+    default pose; stores the world (or "") on ``root``.
+
+    Returns the OpenCV camera-to-world (4×4, metres) per frame and ``{track_id: WorldObject}``
+    of the fused objects (empty without a world).
+    """
     if world is not None:
         animate_camera(cam_obj, world)
         cameras = camera_path(world, frames)
         static = {o.track_id: o for o in world.objects}
         root[WORLD_KEY] = json.dumps(world.to_json())
-    else:
-        if cam_obj.get(WORLD_KEY):   # re-import without a world: back to the fixed camera
-            clear_keys(cam_obj)
-            cam_obj[WORLD_KEY] = False
-            cam_obj.matrix_world = Matrix(blender_camera_matrix_world(DEFAULT_T_WORLD_CV).tolist())
-        cameras = {f.frame: camera_T_world_cv(cam_obj) for f in frames}
-        static = {}
-        root[WORLD_KEY] = ""
+        return cameras, static
+    if cam_obj.get(WORLD_KEY):   # re-import without a world: back to the fixed camera
+        clear_keys(cam_obj)
+        cam_obj[WORLD_KEY] = False
+        cam_obj.matrix_world = Matrix(blender_camera_matrix_world(DEFAULT_T_WORLD_CV).tolist())
+    cameras = {f.frame: camera_T_world_cv(cam_obj) for f in frames}
+    root[WORLD_KEY] = ""
+    return cameras, {}
 
-    scene.frame_start, scene.frame_end = frames[0].frame, frames[-1].frame
 
+def _set_footage(scene: bpy.types.Scene, root: bpy.types.Collection, cam_obj: bpy.types.Object, frames: list,
+                 filepath: str, with_footage: bool) -> list[str]:
+    """Show the frames' footage (camera background and compositor; none without ``with_footage``)
+    and record its spec on ``root``; returns the footage warnings (e.g. missing images)."""
     spec = footage_spec(frames, filepath) if with_footage else None
     warnings = footage_warnings(frames, filepath, spec) if with_footage else []
     image = load_footage(spec) if spec else None
@@ -551,12 +586,19 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
         cam_obj.data.background_images.clear()
     build_compositor(scene, image, spec)
     root["lapose_footage"] = json.dumps(spec) if spec else ""
+    return warnings
 
-    # Group instances by track.
-    tracks = _tracks_of(frames, filepath)
+
+def _sync_proxies(scene: bpy.types.Scene, root: bpy.types.Collection, tracks: dict[int, list], proxy_shape: str,
+                  cameras: dict[int, np.ndarray], static: dict, frame_range: tuple[int, int]) -> tuple[int, int, int]:
+    """Make the scene's proxies those of ``tracks``: re-key existing ones, create the new ones, remove
+    those of tracks no longer in the file and the emptied category collections.
+
+    ``cameras``: OpenCV camera-to-world per frame; ``static``: the fused world objects by track id.
+    Returns the numbers of proxies (created, updated, removed).
+    """
     existing = proxies(scene)
     created = updated = 0
-    frame_range = (frames[0].frame, frames[-1].frame)
     for track_id, items in sorted(tracks.items()):
         obj = existing.pop(track_id, None)
         created, updated = created + (obj is None), updated + (obj is not None)
@@ -568,12 +610,7 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     for coll in list(root.children):   # categories that no longer have a track
         if coll.get(TAG) == "category" and not coll.objects:
             bpy.data.collections.remove(coll)
-    # Frame records without instances still matter for export (frame list, image paths).
-    root["lapose_records"] = json.dumps([{k: v for k, v in f.to_json().items() if k != "instances"}
-                                         for f in frames])
-    scene.frame_set(frames[0].frame)
-    return {"frames": len(frames), "tracks": len(tracks), "created": created, "updated": updated,
-            "removed": removed, "world_objects": len(static), "warnings": warnings}
+    return created, updated, removed
 
 
 def _tracks_of(frames: list, filepath: str) -> dict[int, list]:

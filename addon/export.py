@@ -330,6 +330,38 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
         check_reviewed(scene)
     src = bio.source_path(scene)
     records = bio.frame_records(scene)
+    intr = _export_camera(scene, records, split, root / layout.CAMERA_FILE)
+    seq = sequence or _sequence_name(src)
+    data_scene = _data_scene(scene, intr)
+    materials = _nocs_material(), _id_depth_material()
+    written, models = [], {}
+    snapshot = SceneSnapshot(scene)
+    tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
+    try:
+        for rec in records:
+            frame = rec["frame"]
+            insts = _export_instances(scene, frame, snapshot, only_reviewed, partial_frames)
+            if not insts:
+                continue
+            image_path = _footage_image(rec, src)
+            proxies, units = _link_nocs_proxies(scene, data_scene, frame, insts, shape, models)
+            ids, depth, nocs = _render_ids_depth_nocs(data_scene, proxies, materials, tmp)
+            prefix_rel = f"{split}/{seq}/{frame:06d}"
+            _write_sample(root / prefix_rel, image_path, insts, units, ids, depth, nocs, shape)
+            written.append(prefix_rel)
+        if written:
+            _update_dataset_root(root, split, intr, written, models)
+    finally:
+        _remove_render_scene(data_scene, tmp)
+    return written
+
+
+def _export_camera(scene, records: list[dict], split: str, camera_file: Path) -> Intrinsics:
+    """The one camera of a training export (the first frame record's K and image size).
+
+    ``ValueError`` before anything is written when the footage is a movie, ``split`` is not
+    train/test/val, or ``camera_file`` (the root's camera.json) holds other intrinsics.
+    """
     spec = bio.footage(scene)
     if spec is not None and spec["kind"] == "MOVIE":
         raise ValueError("training export needs image footage (a folder of frames); this import uses a movie")
@@ -337,116 +369,154 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
         raise ValueError(f"split must be train, test or val, got {split!r}")
     rec0 = records[0]
     intr = Intrinsics.from_K(np.asarray(rec0["K"]), rec0["width"], rec0["height"])
-    camera_file = root / layout.CAMERA_FILE
     if camera_file.exists():
         existing = layout.read_camera(camera_file)
         if existing.width != intr.width or existing.height != intr.height or np.abs(existing.K - intr.K).max() > 1e-6:
             raise ValueError(f"{camera_file} holds other intrinsics ({existing.K.tolist()}); "
                              "a NOCS-layout root has one camera: export into another folder")
-    seq = sequence or _sequence_name(src)
-    data_scene = _data_scene(scene, intr)
-    nocs_mat, id_mat = _nocs_material(), _id_depth_material()
-    written, models = [], {}
-    snapshot = SceneSnapshot(scene)
-    tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
-    try:
-        for rec in records:
-            frame = rec["frame"]
-            insts = corrected_instances(scene, frame, snapshot)
-            if not insts:
-                continue
-            if only_reviewed and partial_frames:
-                insts = [i for i in insts if i.verified or i.corrected]
-                if not insts:
-                    continue
-            elif only_reviewed and not all(i.verified or i.corrected for i in insts):
-                continue
-            image_path = Path(rec["image"])
-            if not image_path.is_absolute():
-                image_path = Path(src).parent / image_path
-            if not image_path.exists():
-                raise FileNotFoundError(f"frame {frame}: footage image {image_path} not found")
-            objs, units = [], []
-            for k, inst in enumerate(insts):
-                vertices, faces = proxy_meshes.proxy_geometry(inst.category, shape)
-                extent = 2.0 * np.abs(vertices).max(axis=0)
-                norm = float(np.linalg.norm(inst.s_norm))
-                s_unit, d_unit = inst.s_norm / norm, inst.d * norm      # unit-diagonal NOCS box
-                nocs_vertices = vertices * (s_unit / extent)           # NOCS coords of the stretched proxy
-                mesh = bio.mesh_from_triangles(bpy, f"nocs {frame} {k}", nocs_vertices, faces)
-                obj = bpy.data.objects.new(mesh.name, mesh)
-                obj["lapose_inst_id"] = float(k + 1)
-                obj.matrix_world = _cv_pose_to_world(scene, inst.R, inst.t, d_unit)
-                data_scene.collection.objects.link(obj)
-                objs.append((obj, mesh))
-                units.append((s_unit, d_unit))
-                name = proxy_meshes.proxy_model_name(inst.category, shape)
-                if name not in models:
-                    models[name] = proxy_meshes.sample_surface(vertices, faces).astype(np.float32)
-            for obj, mesh in objs:
-                mesh.materials.clear()
-                mesh.materials.append(nocs_mat)
-            nocs_px = _render_exr(data_scene, os.path.join(tmp, "nocs.exr"))
-            for obj, mesh in objs:
-                mesh.materials.clear()
-                mesh.materials.append(id_mat)
-            id_px = _render_exr(data_scene, os.path.join(tmp, "id.exr"))
-            for obj, mesh in objs:
-                bpy.data.objects.remove(obj)
-                bpy.data.meshes.remove(mesh)
-            hit = id_px[..., 3] > 0.5
-            ids = np.where(hit, np.rint(id_px[..., 0]), layout.BACKGROUND_ID).astype(np.int64)
-            depth = np.where(hit, id_px[..., 1], 0.0)
-            nocs = nocs_px[..., :3] - 0.5
-            mask = ids.astype(np.uint8)
-            prefix_rel = f"{split}/{seq}/{frame:06d}"
-            prefix = root / prefix_rel
-            prefix.parent.mkdir(parents=True, exist_ok=True)
-            files = layout.image_files(prefix)
-            layout.atomic_write_bytes(files["color"], png.encode_png(_read_footage_rgb(str(image_path))))
-            layout.atomic_write_bytes(files["coord"], png.encode_png(
-                layout.encode_coord_png(nocs, mask != layout.BACKGROUND_ID)))
-            layout.atomic_write_bytes(files["mask"], png.encode_png(mask))
-            layout.atomic_write_bytes(files["depth"], png.encode_png(layout.depth_to_mm(depth)))
-            kept = [(k + 1, inst, units[k]) for k, inst in enumerate(insts) if (ids == k + 1).any()]
-            names = [proxy_meshes.proxy_model_name(i.category, shape) for _, i, _ in kept]
-            layout.write_meta(files["meta"], [layout.MetaRow(k, category_info(i.category).class_id, n)
-                                              for (k, i, _), n in zip(kept, names)])
-            label = layout.make_label(
-                class_ids=[category_info(i.category).class_id for _, i, _ in kept],
-                instance_ids=[k for k, _, _ in kept], model_list=names,
-                bboxes=np.asarray([mask_to_bbox(ids == k) for k, _, _ in kept], dtype=np.int64).reshape(len(kept), 4),
-                scales=[u[1] for _, _, u in kept], rotations=[i.R for _, i, _ in kept],
-                translations=[i.t for _, i, _ in kept],
-                handle_visibility=[int(i.handle_visible is not False) for _, i, _ in kept],
-                sizes=[u[0] for _, _, u in kept])
-            layout.write_label(files["label"], label)
-            written.append(prefix_rel)
-        if written:
-            layout.write_camera(camera_file, intr)
-            listed = layout.list_file(root, split)
-            previous = layout.read_list(listed) if os.path.exists(listed) else []
-            layout.write_list(listed, sorted(set(previous) | set(written)))
-            # Object models as the generator writes them (obj_models/synth_<split>.pkl, mug_meta.pkl).
-            models_path = root / "obj_models" / f"synth_{split}.pkl"
-            merged = {}
-            if models_path.exists():  # restricted unpickler: the dataset folder may come from anyone
+    return intr
 
-                merged = load_pickle(models_path, "model points pickle")
-            merged.update(models)
-            layout.atomic_write_bytes(models_path, pickle.dumps(dict(sorted(merged.items())),
-                                                                protocol=layout.PICKLE_PROTOCOL))
-            meta = layout.read_mug_meta(layout.mug_meta_path(root))
-            meta.update({name: (np.zeros(3), 1.0) for name in models if name.startswith("mug_") or name.endswith("_mug")})
-            layout.write_mug_meta(layout.mug_meta_path(root), meta)
-    finally:
-        for obj in list(data_scene.objects):
-            bpy.data.objects.remove(obj)
-        bpy.data.scenes.remove(data_scene)
-        for name in os.listdir(tmp):
-            os.unlink(os.path.join(tmp, name))
-        os.rmdir(tmp)
-    return written
+
+def _export_instances(scene, frame: int, snapshot: SceneSnapshot, only_reviewed: bool,
+                      partial_frames: bool) -> list[poses_format.PoseInstance]:
+    """The instances of ``frame`` to label, or [] when the frame is not exported.
+
+    With ``only_reviewed``: all of them if every one is verified or corrected, else none; with
+    ``partial_frames`` too, just the reviewed ones.
+    """
+    insts = corrected_instances(scene, frame, snapshot)
+    if not only_reviewed:
+        return insts
+    reviewed = [i for i in insts if i.verified or i.corrected]
+    if partial_frames or len(reviewed) == len(insts):
+        return reviewed
+    return []
+
+
+def _footage_image(rec: dict, src: str) -> Path:
+    """The footage image of a frame record (a relative path is relative to the poses file ``src``);
+    ``FileNotFoundError`` when it is missing."""
+    image_path = Path(rec["image"])
+    if not image_path.is_absolute():
+        image_path = Path(src).parent / image_path
+    if not image_path.exists():
+        raise FileNotFoundError(f"frame {rec['frame']}: footage image {image_path} not found")
+    return image_path
+
+
+def _link_nocs_proxies(scene, data_scene, frame: int, insts: list, shape: str,
+                       models: dict) -> tuple[list, list[tuple[np.ndarray, float]]]:
+    """Link one proxy per instance into ``data_scene``, vertices in NOCS coordinates, at its pose.
+
+    Instance ``k`` (0-based) gets id ``k + 1`` (the ``lapose_inst_id`` property the ID material
+    reads).  The proxy mesh is stretched to the unit-diagonal box ``s_unit = s_norm / ‖s_norm‖``
+    and placed with scale ``d_unit = d·‖s_norm‖`` (metres), so its world size is the instance's.
+    Adds each new proxy model's surface points (NOCS, float32) to ``models``.
+    Returns the linked ``(object, mesh)`` pairs and ``(s_unit, d_unit)`` per instance.
+    """
+    objs, units = [], []
+    for k, inst in enumerate(insts):
+        vertices, faces = proxy_meshes.proxy_geometry(inst.category, shape)
+        extent = 2.0 * np.abs(vertices).max(axis=0)
+        norm = float(np.linalg.norm(inst.s_norm))
+        s_unit, d_unit = inst.s_norm / norm, inst.d * norm      # unit-diagonal NOCS box
+        nocs_vertices = vertices * (s_unit / extent)           # NOCS coords of the stretched proxy
+        mesh = bio.mesh_from_triangles(bpy, f"nocs {frame} {k}", nocs_vertices, faces)
+        obj = bpy.data.objects.new(mesh.name, mesh)
+        obj["lapose_inst_id"] = float(k + 1)
+        obj.matrix_world = _cv_pose_to_world(scene, inst.R, inst.t, d_unit)
+        data_scene.collection.objects.link(obj)
+        objs.append((obj, mesh))
+        units.append((s_unit, d_unit))
+        name = proxy_meshes.proxy_model_name(inst.category, shape)
+        if name not in models:
+            models[name] = proxy_meshes.sample_surface(vertices, faces).astype(np.float32)
+    return objs, units
+
+
+def _render_ids_depth_nocs(data_scene, objs: list, materials: tuple,
+                           tmp: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render ``data_scene`` twice (its proxies ``objs`` with the NOCS, then the ID/depth material;
+    EXRs in ``tmp``), then remove the proxies and their meshes.
+
+    Returns (H, W) instance ids (``layout.BACKGROUND_ID`` where no proxy is hit), (H, W) z-depth
+    in metres (0 there) and (H, W, 3) NOCS coordinates (centred on 0), top row first.
+    """
+    nocs_mat, id_mat = materials
+    for obj, mesh in objs:
+        mesh.materials.clear()
+        mesh.materials.append(nocs_mat)
+    nocs_px = _render_exr(data_scene, os.path.join(tmp, "nocs.exr"))
+    for obj, mesh in objs:
+        mesh.materials.clear()
+        mesh.materials.append(id_mat)
+    id_px = _render_exr(data_scene, os.path.join(tmp, "id.exr"))
+    for obj, mesh in objs:
+        bpy.data.objects.remove(obj)
+        bpy.data.meshes.remove(mesh)
+    hit = id_px[..., 3] > 0.5
+    ids = np.where(hit, np.rint(id_px[..., 0]), layout.BACKGROUND_ID).astype(np.int64)
+    depth = np.where(hit, id_px[..., 1], 0.0)
+    return ids, depth, nocs_px[..., :3] - 0.5
+
+
+def _write_sample(prefix: Path, image_path: Path, insts: list, units: list, ids: np.ndarray, depth: np.ndarray,
+                  nocs: np.ndarray, shape: str) -> None:
+    """Write one NOCS-layout sample at ``prefix``: colour (the footage), coord, mask, depth (mm), meta, label.
+
+    Labelled are the instances whose id (``k + 1``) the render hit; ``units``: their (s_unit, d_unit).
+    """
+    mask = ids.astype(np.uint8)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    files = layout.image_files(prefix)
+    layout.atomic_write_bytes(files["color"], png.encode_png(_read_footage_rgb(str(image_path))))
+    layout.atomic_write_bytes(files["coord"], png.encode_png(
+        layout.encode_coord_png(nocs, mask != layout.BACKGROUND_ID)))
+    layout.atomic_write_bytes(files["mask"], png.encode_png(mask))
+    layout.atomic_write_bytes(files["depth"], png.encode_png(layout.depth_to_mm(depth)))
+    kept = [(k + 1, inst, units[k]) for k, inst in enumerate(insts) if (ids == k + 1).any()]
+    names = [proxy_meshes.proxy_model_name(i.category, shape) for _, i, _ in kept]
+    layout.write_meta(files["meta"], [layout.MetaRow(k, category_info(i.category).class_id, n)
+                                      for (k, i, _), n in zip(kept, names)])
+    label = layout.make_label(
+        class_ids=[category_info(i.category).class_id for _, i, _ in kept],
+        instance_ids=[k for k, _, _ in kept], model_list=names,
+        bboxes=np.asarray([mask_to_bbox(ids == k) for k, _, _ in kept], dtype=np.int64).reshape(len(kept), 4),
+        scales=[u[1] for _, _, u in kept], rotations=[i.R for _, i, _ in kept],
+        translations=[i.t for _, i, _ in kept],
+        handle_visibility=[int(i.handle_visible is not False) for _, i, _ in kept],
+        sizes=[u[0] for _, _, u in kept])
+    layout.write_label(files["label"], label)
+
+
+def _update_dataset_root(root: Path, split: str, intr: Intrinsics, written: list[str], models: dict) -> None:
+    """After a training export: the root's camera, ``<split>`` list (merged with the prefixes it
+    held) and object models as the generator writes them (``obj_models/synth_<split>.pkl`` merged,
+    an identity ``mug_meta`` entry per mug model)."""
+    layout.write_camera(root / layout.CAMERA_FILE, intr)
+    listed = layout.list_file(root, split)
+    previous = layout.read_list(listed) if os.path.exists(listed) else []
+    layout.write_list(listed, sorted(set(previous) | set(written)))
+    models_path = root / "obj_models" / f"synth_{split}.pkl"
+    merged = {}
+    if models_path.exists():  # restricted unpickler: the dataset folder may come from anyone
+        merged = load_pickle(models_path, "model points pickle")
+    merged.update(models)
+    layout.atomic_write_bytes(models_path, pickle.dumps(dict(sorted(merged.items())),
+                                                        protocol=layout.PICKLE_PROTOCOL))
+    meta = layout.read_mug_meta(layout.mug_meta_path(root))
+    meta.update({name: (np.zeros(3), 1.0) for name in models if name.startswith("mug_") or name.endswith("_mug")})
+    layout.write_mug_meta(layout.mug_meta_path(root), meta)
+
+
+def _remove_render_scene(data_scene, tmp: str) -> None:
+    """Remove the NOCS render scene with its objects, and the temporary render folder ``tmp``."""
+    for obj in list(data_scene.objects):
+        bpy.data.objects.remove(obj)
+    bpy.data.scenes.remove(data_scene)
+    for name in os.listdir(tmp):
+        os.unlink(os.path.join(tmp, name))
+    os.rmdir(tmp)
 
 
 def _cv_pose_to_world(scene, R, t, d):
