@@ -502,15 +502,17 @@ def import_poses(scene: bpy.types.Scene, filepath: str, proxy_shape: str = "BOX"
     """
     filepath = os.path.abspath(bpy.path.abspath(filepath))
     frames = poses_format.read_poses(filepath)
+    # Everything that can refuse the file is read and checked before the scene is touched.
     intr = _one_camera(frames, filepath)
+    tracks = _tracks_of(frames, filepath)
+    world = read_world_for(filepath)
     root = _ensure_root(scene, filepath)
     cam_obj = ensure_camera(scene, root)
     apply_intrinsics(scene, cam_obj.data, intr)
     cam_obj["lapose_K"] = json.dumps({"K": frames[0].K.tolist(), "width": intr.width, "height": intr.height})
-    cameras, static = _place_camera(root, cam_obj, frames, read_world_for(filepath))
+    cameras, static = _place_camera(root, cam_obj, frames, world)
     scene.frame_start, scene.frame_end = frames[0].frame, frames[-1].frame
     warnings = _set_footage(scene, root, cam_obj, frames, filepath, with_footage)
-    tracks = _tracks_of(frames, filepath)
     created, updated, removed = _sync_proxies(scene, root, tracks, proxy_shape, cameras, static,
                                               (frames[0].frame, frames[-1].frame))
     # Frame records without instances still matter for export (frame list, image paths).

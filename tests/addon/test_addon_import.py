@@ -130,6 +130,30 @@ def test_bad_file_reports_error(lp, tmp_path):
     assert submodule("blender_io").find_root(bpy.context.scene) is None
 
 
+def test_refused_reimport_leaves_the_scene_as_it_was(lp, tmp_path):
+    """A file refused on its content (a track that changes category) changes nothing in the scene."""
+    path = write_sequence(tmp_path, n_frames=3)
+    bpy.ops.import_scene.lapose_poses(filepath=path)
+    scene = bpy.context.scene
+    bio = submodule("blender_io")
+    root = bio.find_root(scene)
+    state = (root["lapose_source"], root["lapose_records"], scene.frame_start, scene.frame_end,
+             len(bpy.data.objects), len(bpy.data.images), len(scene.lapose.items))
+    bad_dir = tmp_path / "other"
+    bad_dir.mkdir()
+    records = jsonl(path)
+    records[1]["instances"][0]["category"] = "can" if records[1]["instances"][0]["category"] != "can" else "mug"
+    for rec in records:
+        rec["frame"] += 10
+    bad = bad_dir / "poses.jsonl"
+    P.write_poses(str(bad), records)
+    with pytest.raises(RuntimeError, match="changes category between frames"):
+        bpy.ops.import_scene.lapose_poses(filepath=str(bad))
+    root = bio.find_root(scene)
+    assert (root["lapose_source"], root["lapose_records"], scene.frame_start, scene.frame_end,
+            len(bpy.data.objects), len(bpy.data.images), len(scene.lapose.items)) == state
+
+
 def test_import_works_in_edit_mode(lp, tmp_path):
     """Built with bpy.data: importing while another object is in Edit Mode works (no mode switch)."""
     mesh = bpy.data.meshes.new("user mesh")
