@@ -149,53 +149,93 @@ def _restore(state: dict, model, opt, shuffle, dataset) -> None:
     dataset.rng.bit_generator.state = json.loads(state["augment_rng"])
 
 
+class _Schedule:
+    """Learning rate of each step: linear warm-up, then cosine decay over the run — measured in steps
+    or, with ``max_minutes``, in wall time, whichever is further along (so a time-capped run still
+    ends cool).  ``start``: ``time.perf_counter()`` at the run's start (moved back by the time a
+    resumed run had already spent)."""
+
+    def __init__(self, cfg: DetectorTrainConfig, total_steps: int, start: float) -> None:
+        self.cfg, self.total, self.start = cfg, total_steps, start
+        self.warmup = min(100, total_steps // 10 + 1)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+    def out_of_time(self) -> bool:
+        return self.cfg.max_minutes is not None and self.elapsed() > 60 * self.cfg.max_minutes
+
+    def lr(self, step: int) -> float:
+        if step < self.warmup:
+            return self.cfg.lr * (step + 1) / self.warmup
+        frac = (step - self.warmup) / max(1, self.total - self.warmup)
+        if self.cfg.max_minutes is not None:
+            frac = max(frac, self.elapsed() / (60.0 * self.cfg.max_minutes))
+        return self.cfg.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
+
+
+def _train_step(model, opt, params, images, targets, lr: float, step: int) -> dict:
+    """One SGD step on a batch; returns the loss terms (floats) and their sum as 'loss'."""
+    import torch
+
+    for group in opt.param_groups:
+        group["lr"] = lr
+    losses = model(images, targets)
+    loss = sum(losses.values())
+    if not torch.isfinite(loss):
+        raise RuntimeError(f"detector training diverged at step {step} (loss {float(loss)}); lower --lr")
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 10.0)
+    opt.step()
+    return {"loss": float(loss.detach()), **{k: round(float(v.detach()), 4) for k, v in losses.items()}}
+
+
+def _write_outputs(cfg: DetectorTrainConfig, model, model_cfg: DetectorConfig, device: str, train: list[str],
+                   val: list[str], step: int, seconds: float, log_lines: list[str]) -> TrainReport:
+    """Evaluate on the held-out images; write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``."""
+    out = Path(cfg.out)
+    model.eval()
+    ckpt = out / "detector.pt"
+    metrics = evaluate_detector(Detector(model, model_cfg, device), val) if val else {}
+    extra = {"train_images": len(train), "val_images": len(val), "steps": step, "seconds": seconds,
+             "data": str(Path(cfg.data).resolve()), "seed": cfg.seed, "init": cfg.init, "lr": cfg.lr,
+             "epochs": cfg.epochs, "batch_size": cfg.batch_size, "image_size": cfg.image_size, "augment": cfg.augment}
+    save_detector_checkpoint(ckpt, model, model_cfg, metrics, extra)
+    atomic_write_json(out / "eval.json", {"metrics": metrics, **extra}, indent=1, sort_keys=True)
+    atomic_write_bytes(out / "train_log.jsonl", ("\n".join(log_lines) + "\n").encode())
+    return TrainReport(str(ckpt), len(train), len(val), step, seconds, metrics)
+
+
 def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
-    """Train, evaluate on the held-out images, write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``."""
+    """Train, evaluate on the held-out images, write ``detector.pt``, ``eval.json`` and ``train_log.jsonl``
+    (and ``last.pt`` after every finished epoch; see the module docstring)."""
     import torch
     from torch.utils.data import DataLoader
 
     _check_config(cfg)
     device = str(resolve_device(cfg.device))
-    prefixes = find_prefixes(cfg.data)
-    train, val = split_prefixes(prefixes, cfg.val_fraction, cfg.seed)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    last = out / "last.pt"
+    train, val = split_prefixes(find_prefixes(cfg.data), cfg.val_fraction, cfg.seed)
+    last = Path(cfg.out) / "last.pt"
     state = _read_training_state(last) if cfg.resume else None
+    Path(cfg.out).mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     model, model_cfg = _build_model(cfg, device)
-
-    augment = DetectorAugConfig() if cfg.augment == "domain" else None
-    dataset = DetectionDataset(train, train=True, seed=cfg.seed, augment=augment)
+    dataset = DetectionDataset(train, train=True, seed=cfg.seed,
+                               augment=DetectorAugConfig() if cfg.augment == "domain" else None)
     shuffle = torch.Generator().manual_seed(cfg.seed)
-    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True,
-                        collate_fn=collate, num_workers=cfg.workers, worker_init_fn=_seed_worker,
-                        generator=shuffle)
+    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, collate_fn=collate,
+                        num_workers=cfg.workers, worker_init_fn=_seed_worker, generator=shuffle)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=1e-4)
-    step, start_epoch, log_lines = 0, 0, []
+    step, start_epoch, log_lines, spent = 0, 0, [], 0.0
     if state is not None:
         _restore(state, model, opt, shuffle, dataset)
-        step, start_epoch, log_lines = int(state["step"]), int(state["epoch_done"]), list(state["log_lines"])
-        LOG.info("resuming %s after epoch %d (step %d)", out, start_epoch, step)
-    total = cfg.epochs * max(1, len(loader))
-    warmup = min(100, total // 10 + 1)
-    start = time.perf_counter() - (float(state["seconds"]) if state is not None else 0.0)
-
-    def lr_at(step: int) -> float:
-        """Linear warm-up, then cosine decay over the run — measured in steps or, with
-        --max-minutes, in wall time, whichever is further along (so a time-capped run still ends cool)."""
-        if step < warmup:
-            return cfg.lr * (step + 1) / warmup
-        frac = (step - warmup) / max(1, total - warmup)
-        if cfg.max_minutes is not None:
-            frac = max(frac, (time.perf_counter() - start) / (60.0 * cfg.max_minutes))
-        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0)))
-
-    def out_of_time() -> bool:
-        return cfg.max_minutes is not None and time.perf_counter() - start > 60 * cfg.max_minutes
-
-    stop = out_of_time()
+        step, start_epoch, spent = int(state["step"]), int(state["epoch_done"]), float(state["seconds"])
+        log_lines = list(state["log_lines"])
+        LOG.info("resuming %s after epoch %d (step %d)", cfg.out, start_epoch, step)
+    schedule = _Schedule(cfg, cfg.epochs * max(1, len(loader)), time.perf_counter() - spent)
+    stop = schedule.out_of_time()
     for epoch in range(start_epoch, cfg.epochs):
         if stop:
             break
@@ -203,40 +243,17 @@ def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
         for images, targets in loader:
             images = [im.to(device) for im in images]
             targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step)
-            losses = model(images, targets)
-            loss = sum(losses.values())
-            if not torch.isfinite(loss):
-                raise RuntimeError(f"detector training diverged at step {step} (loss {float(loss)}); lower --lr")
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 10.0)
-            opt.step()
+            terms = _train_step(model, opt, params, images, targets, schedule.lr(step), step)
             step += 1
             if step % 20 == 0 or step == 1:
-                entry = {"step": step, "epoch": epoch, "loss": float(loss.detach()), "lr": opt.param_groups[0]["lr"],
-                         **{k: round(float(v.detach()), 4) for k, v in losses.items()},
-                         "minutes": (time.perf_counter() - start) / 60}
-                log_lines.append(json.dumps(entry))
-                LOG.info("step %d epoch %d loss %.3f", step, epoch, float(loss.detach()))
-            if out_of_time():
-                stop = True
+                log_lines.append(json.dumps({"step": step, "epoch": epoch, "loss": terms.pop("loss"),
+                                             "lr": opt.param_groups[0]["lr"], **terms,
+                                             "minutes": schedule.elapsed() / 60}))
+                LOG.info("step %d epoch %d loss %.3f", step, epoch, json.loads(log_lines[-1])["loss"])
+            stop = schedule.out_of_time()
+            if stop:
                 break
         if not stop:  # a finished epoch: the state to resume from
-            snapshot = _training_state(model, opt, shuffle, dataset, epoch + 1, step, time.perf_counter() - start,
-                                       log_lines)
+            snapshot = _training_state(model, opt, shuffle, dataset, epoch + 1, step, schedule.elapsed(), log_lines)
             atomic_write(last, lambda handle: torch.save(snapshot, handle))
-    seconds = time.perf_counter() - start
-    model.eval()
-    ckpt = out / "detector.pt"
-    detector = Detector(model, model_cfg, device)
-    metrics = evaluate_detector(detector, val) if val else {}
-    extra = {"train_images": len(train), "val_images": len(val), "steps": step, "seconds": seconds,
-             "data": str(Path(cfg.data).resolve()), "seed": cfg.seed, "init": cfg.init, "lr": cfg.lr,
-             "epochs": cfg.epochs, "batch_size": cfg.batch_size, "image_size": cfg.image_size, "augment": cfg.augment}
-    save_detector_checkpoint(ckpt, model, model_cfg, metrics, extra)
-    atomic_write_json(out / "eval.json", {"metrics": metrics, **extra}, indent=1, sort_keys=True)
-
-    atomic_write_bytes(out / "train_log.jsonl", ("\n".join(log_lines) + "\n").encode())
-    return TrainReport(str(ckpt), len(train), len(val), step, seconds, metrics)
+    return _write_outputs(cfg, model, model_cfg, device, train, val, step, schedule.elapsed(), log_lines)
