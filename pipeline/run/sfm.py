@@ -121,22 +121,7 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
     image_dir = work / "images"
     image_dir.mkdir(parents=True)
     result = SfmResult(ok=False, key=key)
-    kept, repeats, names = [], {}, {}
-    previous, previous_index = None, None
-    for index, read in frames:   # one frame in memory at a time (long videos)
-        try:
-            rgb = read()
-        except Exception as exc:  # noqa: BLE001 - an unreadable frame just has no camera
-            result.frame_status[index] = f"not decoded ({str(exc)[:120]})"
-            continue
-        small = rgb[::8, ::8].astype(np.float32)
-        if _is_repeat(small, previous):
-            repeats[index] = previous_index
-            continue
-        kept.append(index)
-        previous, previous_index = small, index
-        names[index] = f"{index:06d}.png"
-        cv2.imwrite(str(image_dir / names[index]), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    kept, repeats, names = _write_distinct_frames(frames, image_dir, result)
     result.stats = {"frames": len(frames), "distinct_frames": len(kept), "registered": 0}
     if repeats:
         result.messages.append(f"{len(repeats)} frame(s) repeat the frame before them; they take its camera")
@@ -148,55 +133,13 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
     previous_level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 2  # COLMAP logs every step at INFO; keep warnings out too, we report
     try:
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "PINHOLE"
-        reader.camera_params = ",".join(f"{v:.10g}" for v in (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = config.threads
-        extraction.use_gpu = False
-        extraction.max_image_size = config.max_image_size
-        extraction.sift.max_num_features = config.max_features
-        extraction.sift.first_octave = config.first_octave
-        pycolmap.extract_features(db_path, image_dir, image_names=[names[i] for i in kept],
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        keypoints = _extract_features(db_path, image_dir, [names[i] for i in kept], K, config)
+        keypoints = {i: keypoints.get(names[i], 0) for i in kept}
         t_extract = time.perf_counter()
-        db = pycolmap.Database.open(db_path)
-        try:
-            ids = {im.name: im.image_id for im in db.read_all_images()}
-            keypoints = {i: int(db.num_keypoints_for_image(ids[names[i]])) if names[i] in ids else 0 for i in kept}
-        finally:
-            db.close()
-        few = [i for i in kept if keypoints[i] < config.min_features]
-        if few:
-            result.messages.append(f"{len(few)} frame(s) have fewer than {config.min_features} features "
-                                   f"(blank or blurred): {_frame_list(few)}")
-        for i in few:
-            result.frame_status[i] = f"few features ({keypoints[i]})"
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = config.threads
-        matching.use_gpu = False
-        if len(kept) <= config.exhaustive_up_to:
-            pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
-            match_mode = "exhaustive"
-        else:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = config.overlap
-            pairing.quadratic_overlap = True
-            pairing.loop_detection = False
-            pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
-                                      device=pycolmap.Device.cpu)
-            match_mode = f"sequential (overlap {config.overlap}, quadratic)"
+        _flag_few_features(result, keypoints, config)
+        match_mode = _match_features(db_path, len(kept), config)
         t_match = time.perf_counter()
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = config.threads
-        options.ba_refine_focal_length = False
-        options.ba_refine_principal_point = False
-        options.ba_refine_extra_params = False
-        options.multiple_models = True
-        options.max_runtime_seconds = int(config.max_seconds)
-        options.random_seed = config.seed
-        reconstructions = pycolmap.incremental_mapping(db_path, image_dir, work / "sparse", options=options)
+        reconstructions = _incremental_mapping(db_path, image_dir, work, config)
         t_map = time.perf_counter()
     except Exception as exc:  # noqa: BLE001 - COLMAP errors on bad footage are reported, not raised
         result.messages.append(f"structure from motion failed: {type(exc).__name__}: {str(exc)[:300]}")
@@ -210,6 +153,110 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
         result.messages.append("no reconstruction: COLMAP found no initial image pair (frames too alike — the "
                                "camera may only rotate — or too few shared features)")
         return _finish(result, repeats, work, start)
+    _read_reconstruction(result, reconstructions, names, kept, config)
+    return _finish(result, repeats, work, start)
+
+
+def _write_distinct_frames(frames: list[tuple[int, Callable[[], np.ndarray]]], image_dir: Path,
+                           result: SfmResult) -> tuple[list[int], dict[int, int], dict[int, str]]:
+    """Decode each frame and write it as PNG under ``image_dir``, skipping repeats of the frame before.
+
+    Returns (indices written, {repeated index: the index it repeats}, {index: file name}); frames that
+    fail to decode get a ``result.frame_status`` entry.  One frame is in memory at a time (long videos).
+    """
+    kept, repeats, names = [], {}, {}
+    previous, previous_index = None, None
+    for index, read in frames:
+        try:
+            rgb = read()
+        except Exception as exc:  # noqa: BLE001 - an unreadable frame just has no camera
+            result.frame_status[index] = f"not decoded ({str(exc)[:120]})"
+            continue
+        small = rgb[::8, ::8].astype(np.float32)
+        if _is_repeat(small, previous):
+            repeats[index] = previous_index
+            continue
+        kept.append(index)
+        previous, previous_index = small, index
+        names[index] = f"{index:06d}.png"
+        cv2.imwrite(str(image_dir / names[index]), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    return kept, repeats, names
+
+
+def _extract_features(db_path: Path, image_dir: Path, image_names: list[str], K: np.ndarray,
+                      config: SfmConfig) -> dict[str, int]:
+    """SIFT features of ``image_names`` into the COLMAP database (one PINHOLE camera from K, pixel
+    centres at +0.5 as COLMAP counts them); returns {image name: number of keypoints}."""
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = ",".join(f"{v:.10g}" for v in (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = config.threads
+    extraction.use_gpu = False
+    extraction.max_image_size = config.max_image_size
+    extraction.sift.max_num_features = config.max_features
+    extraction.sift.first_octave = config.first_octave
+    pycolmap.extract_features(db_path, image_dir, image_names=image_names,
+                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(db_path)
+    try:
+        return {im.name: int(db.num_keypoints_for_image(im.image_id)) for im in db.read_all_images()}
+    finally:
+        db.close()
+
+
+def _flag_few_features(result: SfmResult, keypoints: dict[int, int], config: SfmConfig) -> None:
+    """Report frames with fewer than ``config.min_features`` keypoints (blank or blurred)."""
+    few = [i for i in keypoints if keypoints[i] < config.min_features]
+    if few:
+        result.messages.append(f"{len(few)} frame(s) have fewer than {config.min_features} features "
+                               f"(blank or blurred): {_frame_list(few)}")
+    for i in few:
+        result.frame_status[i] = f"few features ({keypoints[i]})"
+
+
+def _match_features(db_path: Path, n_images: int, config: SfmConfig) -> str:
+    """Exhaustive matching for short sequences, sequential (quadratic overlap) for long ones; returns the mode."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = config.threads
+    matching.use_gpu = False
+    if n_images <= config.exhaustive_up_to:
+        pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+        return "exhaustive"
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = config.overlap
+    pairing.quadratic_overlap = True
+    pairing.loop_detection = False
+    pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
+                              device=pycolmap.Device.cpu)
+    return f"sequential (overlap {config.overlap}, quadratic)"
+
+
+def _incremental_mapping(db_path: Path, image_dir: Path, work: Path, config: SfmConfig) -> dict:
+    """COLMAP's incremental mapper with the intrinsics held fixed (they are known); {id: Reconstruction}."""
+    import pycolmap
+
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = config.threads
+    options.ba_refine_focal_length = False
+    options.ba_refine_principal_point = False
+    options.ba_refine_extra_params = False
+    options.multiple_models = True
+    options.max_runtime_seconds = int(config.max_seconds)
+    options.random_seed = config.seed
+    return pycolmap.incremental_mapping(db_path, image_dir, work / "sparse", options=options)
+
+
+def _read_reconstruction(result: SfmResult, reconstructions: dict, names: dict[int, str], kept: list[int],
+                         config: SfmConfig) -> None:
+    """Fill ``result`` from the largest reconstruction: camera-to-world of every registered frame
+    (OpenCV camera frame, COLMAP's world), stats, sparse points, and the verdict ``ok`` (at least
+    2 frames registered and the camera moves at least ``config.min_motion`` of the scene depth)."""
     rec = max(reconstructions.values(), key=lambda r: r.num_reg_images())
     by_name = {v: k for k, v in names.items()}
     for image in rec.images.values():
@@ -250,7 +297,6 @@ def solve_camera_path(frames: list[tuple[int, Callable[[], np.ndarray]]], K: np.
     elif len(points):
         keep = np.random.default_rng(config.seed).permutation(len(points))[:MAX_POINTS]
         result.points = np.round(points[np.sort(keep)], 6)   # as cached: a resumed run fuses the same numbers
-    return _finish(result, repeats, work, start)
 
 
 def _finish(result: SfmResult, repeats: dict[int, int], work: Path, start: float) -> SfmResult:
