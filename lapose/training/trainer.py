@@ -326,35 +326,41 @@ class _Run:
                 "optimizer": self.optimizer.state_dict(), "train_config": json.dumps(self.config.to_dict()),
                 "torch_rng": torch.get_rng_state()}
 
-    def run(self, save_final: Callable[[], str]) -> TrainResult:
+    def _resume_or_start(self, last: Path) -> tuple[int, int]:
+        """(first epoch, first step): restored from ``last`` with ``--resume``, else (0, 0) from the seed.
+
+        Refuses a missing, unreadable or foreign ``last.pt`` on resume, and an existing one without.
+        """
         cfg = self.config
-        self.out.mkdir(parents=True, exist_ok=True)
-        last = self.out / "last.pt"
-        start_epoch, step = 0, 0
-        if cfg.resume:
-            if not last.exists():
-                raise FileNotFoundError(f"--resume: {last} does not exist (no finished epoch to resume from)")
-            try:  # weights only: a crafted last.pt cannot run code
-                state = torch.load(last, map_location="cpu", weights_only=True)
-            except Exception as exc:  # noqa: BLE001 - pickle/zip errors of a foreign or damaged file
-                raise ValueError(f"--resume: {last} is not a readable training checkpoint "
-                                 f"({type(exc).__name__}: {str(exc)[:200]})") from exc
-            if not isinstance(state, dict) or not {"model", "optimizer", "torch_rng", "epoch_done"} <= set(state):
-                raise ValueError(f"--resume: {last} is not a lapose training checkpoint (missing model/optimizer "
-                                 f"state)")
-            if state.get("kind") != self.kind:
-                raise ValueError(f"--resume: {last} is a {state.get('kind')!r} run, not {self.kind!r}")
-            self.net.load_state_dict(state["model"])
-            self.optimizer.load_state_dict(state["optimizer"])
-            torch.set_rng_state(state["torch_rng"])
-            start_epoch, step = int(state["epoch_done"]), int(state["step"])
-            logger.info("resuming %s after epoch %d (step %d)", self.out, start_epoch, step)
-        else:
+        if not cfg.resume:
             torch.manual_seed(cfg.seed)
             if last.exists():
                 raise FileExistsError(f"{self.out} already holds a run (last.pt); use --resume to continue it or "
                                       "choose another --out")
+            return 0, 0
+        if not last.exists():
+            raise FileNotFoundError(f"--resume: {last} does not exist (no finished epoch to resume from)")
+        try:  # weights only: a crafted last.pt cannot run code
+            state = torch.load(last, map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - pickle/zip errors of a foreign or damaged file
+            raise ValueError(f"--resume: {last} is not a readable training checkpoint "
+                             f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+        if not isinstance(state, dict) or not {"model", "optimizer", "torch_rng", "epoch_done"} <= set(state):
+            raise ValueError(f"--resume: {last} is not a lapose training checkpoint (missing model/optimizer "
+                             f"state)")
+        if state.get("kind") != self.kind:
+            raise ValueError(f"--resume: {last} is a {state.get('kind')!r} run, not {self.kind!r}")
+        self.net.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        logger.info("resuming %s after epoch %d (step %d)", self.out, int(state["epoch_done"]), int(state["step"]))
+        return int(state["epoch_done"]), int(state["step"])
 
+    def run(self, save_final: Callable[[], str]) -> TrainResult:
+        cfg = self.config
+        self.out.mkdir(parents=True, exist_ok=True)
+        last = self.out / "last.pt"
+        start_epoch, step = self._resume_or_start(last)
         atomic_write_json(self.out / "train_config.json", cfg.to_dict())
         fields = ["step", "epoch", "lr", *self.terms, "samples_per_s"]
         log = CsvLog(self.out / "log.csv", fields, keep_until_step=step if cfg.resume else None)
