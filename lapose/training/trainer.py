@@ -168,6 +168,28 @@ def atomic_torch_save(obj, path: str | os.PathLike) -> None:
     atomic_write(path, lambda handle: torch.save(obj, handle))
 
 
+def read_training_state(path: Path, kind: str, keys: set[str]) -> dict:
+    """The ``last.pt`` training state of a ``kind`` run ('pose', 'scale', 'detector', ...), for ``--resume``.
+
+    Loaded with weights only (a crafted file cannot run code) and checked to be a dict holding
+    ``keys`` and ``kind``; a missing, unreadable or foreign file raises ``FileNotFoundError`` /
+    ``ValueError`` with a message that names it.
+    """
+    if not path.exists():
+        raise FileNotFoundError(f"--resume: {path} does not exist (no finished epoch to resume from)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - pickle/zip errors of a foreign or damaged file
+        raise ValueError(f"--resume: {path} is not a readable training checkpoint "
+                         f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+    if not isinstance(state, dict) or not keys <= set(state):
+        missing = sorted(keys - set(state)) if isinstance(state, dict) else sorted(keys)
+        raise ValueError(f"--resume: {path} is not a lapose training checkpoint (missing {', '.join(missing)})")
+    if state.get("kind") != kind:
+        raise ValueError(f"--resume: {path} is a {state.get('kind')!r} run, not {kind!r}")
+    return state
+
+
 class CsvLog:
     """``log.csv`` with a fixed header; on resume, rows after the resumed step are dropped."""
     def __init__(self, path: Path, fields: list[str], keep_until_step: int | None) -> None:
@@ -338,18 +360,7 @@ class _Run:
                 raise FileExistsError(f"{self.out} already holds a run (last.pt); use --resume to continue it or "
                                       "choose another --out")
             return 0, 0
-        if not last.exists():
-            raise FileNotFoundError(f"--resume: {last} does not exist (no finished epoch to resume from)")
-        try:  # weights only: a crafted last.pt cannot run code
-            state = torch.load(last, map_location="cpu", weights_only=True)
-        except Exception as exc:  # noqa: BLE001 - pickle/zip errors of a foreign or damaged file
-            raise ValueError(f"--resume: {last} is not a readable training checkpoint "
-                             f"({type(exc).__name__}: {str(exc)[:200]})") from exc
-        if not isinstance(state, dict) or not {"model", "optimizer", "torch_rng", "epoch_done"} <= set(state):
-            raise ValueError(f"--resume: {last} is not a lapose training checkpoint (missing model/optimizer "
-                             f"state)")
-        if state.get("kind") != self.kind:
-            raise ValueError(f"--resume: {last} is a {state.get('kind')!r} run, not {self.kind!r}")
+        state = read_training_state(last, self.kind, {"model", "optimizer", "torch_rng", "epoch_done", "step"})
         self.net.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])

@@ -26,6 +26,7 @@ import numpy as np
 
 from lapose.device import DEFAULT_DEVICE, resolve_device
 from lapose.formats.atomic import atomic_write, atomic_write_bytes, atomic_write_json
+from lapose.training.trainer import read_training_state
 
 from .augment import DetectorAugConfig
 from .data import DetectionDataset, collate, find_prefixes, split_prefixes
@@ -95,9 +96,9 @@ def _check_config(cfg: DetectorTrainConfig) -> None:
     if cfg.augment not in ("domain", "none"):
         raise ValueError(f"--augment must be 'domain' or 'none', got {cfg.augment!r}")
     last = Path(cfg.out) / "last.pt"
-    if cfg.resume and not last.exists():
-        raise FileNotFoundError(f"--resume: {last} does not exist (no finished epoch to resume from)")
-    if not cfg.resume and last.exists():
+    if cfg.resume:
+        read_training_state(last, "detector", _STATE_KEYS)   # refuse a missing or foreign run before any work
+    elif last.exists():
         raise FileExistsError(f"{cfg.out} already holds a detector run (last.pt); use --resume to continue it "
                               "or choose another --out")
 
@@ -122,21 +123,6 @@ def _training_state(model, opt, shuffle, dataset, epoch_done: int, step: int, se
             "optimizer": opt.state_dict(), "epoch_done": epoch_done, "step": step, "seconds": seconds,
             "torch_rng": torch.get_rng_state(), "shuffle_rng": shuffle.get_state(),
             "augment_rng": json.dumps(dataset.rng.bit_generator.state), "log_lines": list(log_lines)}
-
-
-def _read_training_state(path: Path) -> dict:
-    """``last.pt`` of a detector run, checked (weights only: a crafted file cannot run code)."""
-    import torch
-
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - pickle/zip errors of a foreign or damaged file
-        raise ValueError(f"--resume: {path} is not a readable training checkpoint "
-                         f"({type(exc).__name__}: {str(exc)[:200]})") from exc
-    if not isinstance(state, dict) or state.get("kind") != "detector" or not _STATE_KEYS <= set(state):
-        raise ValueError(f"--resume: {path} is not the last.pt of a detector run (expected the keys "
-                         f"{sorted(_STATE_KEYS)})")
-    return state
 
 
 def _restore(state: dict, model, opt, shuffle, dataset) -> None:
@@ -217,7 +203,7 @@ def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
     device = str(resolve_device(cfg.device))
     train, val = split_prefixes(find_prefixes(cfg.data), cfg.val_fraction, cfg.seed)
     last = Path(cfg.out) / "last.pt"
-    state = _read_training_state(last) if cfg.resume else None
+    state = read_training_state(last, "detector", _STATE_KEYS) if cfg.resume else None
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     model, model_cfg = _build_model(cfg, device)

@@ -75,10 +75,10 @@ def test_a_foreign_last_pt_is_refused(tmp_path, capsys):
     _dataset(tmp_path / "data", n=6)
     out = tmp_path / "run"
     out.mkdir()
-    torch.save({"model": {}, "kind": "pose"}, out / "last.pt")
+    torch.save({k: 0 for k in train_module._STATE_KEYS} | {"kind": "pose"}, out / "last.pt")
     code = main(["train-detector", "--data", str(tmp_path / "data"), "--out", str(out), "--resume"])
     err = capsys.readouterr().err
-    assert code == 2 and "is not the last.pt of a detector run" in err
+    assert code == 2 and "is a 'pose' run, not 'detector'" in err
     (out / "last.pt").write_bytes(b"junk")
     code = main(["train-detector", "--data", str(tmp_path / "data"), "--out", str(out), "--resume"])
     assert code == 2 and "not a readable training checkpoint" in capsys.readouterr().err
