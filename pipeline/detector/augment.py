@@ -35,7 +35,7 @@ from pipeline.synth.appearance import apply_camera_effects, sample_camera_effect
 class DetectorAugConfig:
     """Probabilities and ranges of :func:`augment_sample` (see the module docstring)."""
 
-    scale_range: tuple[float, float] = (0.6, 1.5)
+    scale_range: tuple[float, float] = (0.6, 2.5)
     scale_prob: float = 0.7
     colour_prob: float = 0.8
     background_prob: float = 0.3
