@@ -274,6 +274,17 @@ def _read_footage_rgb(path: str) -> np.ndarray:
     return np.clip(np.rint(px.reshape(h, w, 4)[::-1, :, :3] * 255.0), 0, 255).astype(np.uint8)
 
 
+def _checked_sequence_name(name: str) -> str:
+    """``name`` when it is one folder name (letters, digits, ``-``, ``_``, ``.``; not ``.``/``..``).
+
+    ``ValueError`` otherwise, before anything is written: a name with a separator or ``..``
+    would put the samples outside ``<root>/<split>/``.
+    """
+    if name in (".", "..") or not all(c.isalnum() or c in "-_." for c in name):
+        raise ValueError(f"sequence must be one folder name (letters, digits, '-', '_', '.'), got {name!r}")
+    return name
+
+
 def _sequence_name(src: str) -> str:
     name = Path(src).resolve().parent.name if src else "sequence"
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name) or "sequence"
@@ -331,12 +342,13 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     src = bio.source_path(scene)
     records = bio.frame_records(scene)
     intr = _export_camera(scene, records, split, root / layout.CAMERA_FILE)
-    seq = sequence or _sequence_name(src)
-    data_scene = _data_scene(scene, intr)
-    materials = _nocs_material(), _id_depth_material()
+    seq = _checked_sequence_name(sequence) if sequence else _sequence_name(src)
     written, models = [], {}
     snapshot = SceneSnapshot(scene)
     tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
+    # Created last, just before the try: nothing that can raise stands between it and its removal.
+    data_scene = _data_scene(scene, intr)
+    materials = _nocs_material(), _id_depth_material()
     try:
         for rec in records:
             frame = rec["frame"]

@@ -72,3 +72,20 @@ def test_training_export_is_consistent(lp, tmp_path):
         item.verified = True
     with pytest.raises(RuntimeError, match="other intrinsics"):
         bpy.ops.lapose.export_training(directory=str(root))
+
+
+@pytest.mark.parametrize("name", ["../elsewhere", "a/b", "..", "seq name"])
+def test_a_sequence_name_that_is_not_one_folder_is_refused(lp, tmp_path, name):
+    path = write_sequence(tmp_path / "seq", n_frames=1)
+    bpy.ops.import_scene.lapose_poses(filepath=path)
+    for item in bpy.context.scene.lapose.items:
+        item.verified = True
+    scenes = set(bpy.data.scenes.keys())
+    root = tmp_path / "dataset"
+    with pytest.raises(RuntimeError, match="sequence must be one folder name"):
+        bpy.ops.lapose.export_training(directory=str(root), sequence=name)
+    assert not root.exists() and not (tmp_path / "elsewhere").exists()
+    assert set(bpy.data.scenes.keys()) == scenes   # no render scene left behind
+    assert bpy.ops.lapose.export_training(directory=str(root), sequence="take_2.v1") == {"FINISHED"}
+    assert layout.read_list(layout.list_file(root, "train")) == ["train/take_2.v1/000000"]
+    assert set(bpy.data.scenes.keys()) == scenes
