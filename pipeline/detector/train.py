@@ -90,17 +90,19 @@ _STATE_KEYS = {"kind", "model", "optimizer", "epoch_done", "step", "seconds", "t
                "augment_rng", "log_lines"}
 
 
-def _check_config(cfg: DetectorTrainConfig) -> None:
+def _check_config(cfg: DetectorTrainConfig) -> dict | None:
+    """Refuse bad options before any work; the checked ``last.pt`` state with ``resume``, else None."""
     if cfg.epochs < 1 or cfg.batch_size < 1 or not 0.0 <= cfg.val_fraction < 1.0:
         raise ValueError("--epochs and --batch-size must be >= 1 and --val-fraction in [0, 1)")
     if cfg.augment not in ("domain", "none"):
         raise ValueError(f"--augment must be 'domain' or 'none', got {cfg.augment!r}")
     last = Path(cfg.out) / "last.pt"
     if cfg.resume:
-        read_training_state(last, "detector", _STATE_KEYS)   # refuse a missing or foreign run before any work
-    elif last.exists():
+        return read_training_state(last, "detector", _STATE_KEYS)   # a missing or foreign run is refused here
+    if last.exists():
         raise FileExistsError(f"{cfg.out} already holds a detector run (last.pt); use --resume to continue it "
                               "or choose another --out")
+    return None
 
 
 def _build_model(cfg: DetectorTrainConfig, device: str):
@@ -199,11 +201,10 @@ def train_detector(cfg: DetectorTrainConfig) -> TrainReport:
     import torch
     from torch.utils.data import DataLoader
 
-    _check_config(cfg)
+    state = _check_config(cfg)
     device = str(resolve_device(cfg.device))
     train, val = split_prefixes(find_prefixes(cfg.data), cfg.val_fraction, cfg.seed)
     last = Path(cfg.out) / "last.pt"
-    state = read_training_state(last, "detector", _STATE_KEYS) if cfg.resume else None
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     model, model_cfg = _build_model(cfg, device)
