@@ -8,13 +8,16 @@ Each ``--run LABEL=DIR`` is a training run written with ``lapose train --snapsho
 ``DIR/snapshots/step_NNNNNNN.pt`` (and ``DIR/model.pt``, the annealed end of the run) is evaluated
 with ground-truth masks on the first ``--limit`` test images, bf16 inference.  Samples seen =
 step × the run's batch size + ``--init-samples`` (what its ``--init`` checkpoint had already seen).
-``--baseline`` adds one point (e.g. the shipped model at ``--init-samples``).  Evaluations are
+``--baseline`` adds one point (e.g. the shipped model at ``--init-samples``).  Each run point also
+carries the wall-clock minutes of training it took (summed from ``log.csv``), and ``--plot`` adds a
+second row against those minutes: the view for comparing variants under one time budget.  Evaluations are
 cached in ``OUT/<run folder name>/`` (a rerun only evaluates new snapshots).  Prints and writes
 ``OUT/learning_curve.json``; ``--plot`` draws NIoU25, 10°, 0.5d and 10°0.5d against samples seen.
 """
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
 from pathlib import Path
@@ -45,10 +48,20 @@ def evaluate_point(ckpt: Path, out: Path, args) -> dict:
 
 def run_points(label: str, run: Path, args) -> list[dict]:
     batch = json.loads((run / "train_config.json").read_text())["batch_size"]
+    minutes, total = {}, 0.0
+    with open(run / "log.csv", newline="") as handle:
+        for row in csv.DictReader(handle):
+            total += batch / max(float(row["samples_per_s"]), 1e-9) / 60.0
+            minutes[int(row["step"])] = total
+
+    def at(step: int) -> dict:
+        # a snapshot named step_N is written after N steps, i.e. after logged step N - 1
+        return {"minutes": round(minutes[step - 1], 2)} if step - 1 in minutes else {}
+
     points = []
     for snap in sorted((run / "snapshots").glob("step_*.pt")):
         step = int(snap.stem.split("_")[1])
-        points.append({"label": label, "step": step, "samples": args.init_samples + step * batch,
+        points.append({"label": label, "step": step, "samples": args.init_samples + step * batch, **at(step),
                        **evaluate_point(snap, Path(args.out) / run.name / snap.stem, args)})
     final = run / "model.pt"
     summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() else {}
@@ -57,7 +70,7 @@ def run_points(label: str, run: Path, args) -> list[dict]:
     elif final.exists():
         step = int(summary.get("steps", points[-1]["step"] if points else 0))
         points.append({"label": label, "step": step, "samples": args.init_samples + step * batch, "final": True,
-                       **evaluate_point(final, Path(args.out) / run.name / "final", args)})
+                       **at(step), **evaluate_point(final, Path(args.out) / run.name / "final", args)})
     return points
 
 
@@ -67,15 +80,21 @@ def plot(points: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
-    for ax, key in zip(axes, ("NIoU25", "10deg", "0.5d", "10deg0.5d")):
-        for label in dict.fromkeys(p["label"] for p in points):
-            pts = sorted((p for p in points if p["label"] == label), key=lambda p: p["samples"])
-            ax.plot([p["samples"] / 1000 for p in pts], [p[key] for p in pts], "o-", label=label, ms=4)
-        ax.set_title(f"{key} (normalised mAP, %)")
-        ax.set_xlabel("training samples seen (thousands)")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    # Second row (runs only): the same against wall-clock minutes of training, for fixed-budget comparisons.
+    rows = [("samples", "training samples seen (thousands)", 1000.0)]
+    if any("minutes" in p for p in points):
+        rows.append(("minutes", "minutes of training (wall clock)", 1.0))
+    fig, axes = plt.subplots(len(rows), 4, figsize=(16, 3.6 * len(rows)), squeeze=False)
+    for (x_key, x_label, x_unit), row_axes in zip(rows, axes):
+        for ax, key in zip(row_axes, ("NIoU25", "10deg", "0.5d", "10deg0.5d")):
+            for label in dict.fromkeys(p["label"] for p in points):
+                pts = sorted((p for p in points if p["label"] == label and x_key in p), key=lambda p: p[x_key])
+                if pts:
+                    ax.plot([p[x_key] / x_unit for p in pts], [p[key] for p in pts], "o-", label=label, ms=4)
+            ax.set_title(f"{key} (normalised mAP, %)")
+            ax.set_xlabel(x_label)
+            ax.grid(alpha=0.3)
+        row_axes[0].legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
