@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=str(REPO / "examples" / "sample_sequence"))
     parser.add_argument("--split", default="test")
     parser.add_argument("--preset", default="small")
+    parser.add_argument("--ablation", default=None, help="paper ablation row A-G on top of --preset (E: the stage-4 default)")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=16)
@@ -41,12 +42,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.cli.train import parse_frame_size
     from lapose.data.dataset import NocsInstanceDataset, SampleConfig, SourceSpec, collate
+    from lapose.model.config import ablation_config, preset
     from lapose.model.network import build_model
     from lapose.training.trainer import OptimConfig, build_optimizer, centralise_gradients, pose_losses
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    base = build_model(args.preset, announce=False)
+    config = ablation_config(args.ablation, args.preset) if args.ablation else preset(args.preset)
+    base = build_model(config, announce=False)
     sample_cfg = SampleConfig.for_model(base.config, train=True, augment=True)
     dataset = NocsInstanceDataset([SourceSpec(args.data, args.split, frame_size=parse_frame_size(args.frame_size))],
                                   sample_cfg, seed=0)
@@ -61,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     state = {k: v.clone() for k, v in base.state_dict().items()}
     setups = {}
     for name in variants:
-        model = build_model(args.preset, announce=False)
+        model = build_model(config, announce=False)
         model.load_state_dict(state)
         model.train()
         channels_last = name.endswith("+cl")
@@ -99,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             rates[name].append(wall)
             cpu_rates[name].append(cpu)
 
-    print(f"preset {args.preset}, batch {args.batch_size}, {args.threads} threads, torch {torch.__version__}, "
+    model_name = args.preset + (f" + ablation {args.ablation}" if args.ablation else "")
+    print(f"preset {model_name}, batch {args.batch_size}, {args.threads} threads, torch {torch.__version__}, "
           f"{args.rounds} rounds x {args.steps} steps per variant, interleaved")
     print(f"data loader (one process, training samples): {data_rate:.1f} samples/s wall, "
           f"{data_cpu_rate:.1f} samples per CPU-second")
