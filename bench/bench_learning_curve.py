@@ -19,7 +19,6 @@ cached in ``OUT/<run folder name>/`` (a rerun only evaluates new snapshots).  Pr
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -30,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 from lapose.evaluation.eval_model import EvalConfig, evaluate_model  # noqa: E402
 from lapose.evaluation.size_agreement import size_agreement  # noqa: E402
 from lapose.formats.nocs_results import read_results  # noqa: E402
+from lapose.training import read_log  # noqa: E402
 
 KEYS = ("NIoU25", "NIoU50", "10deg", "0.5d", "10deg0.5d", "10deg0.2d")
 
@@ -52,10 +52,9 @@ def run_points(label: str, run: Path, args, start: dict | None = None) -> list[d
     """Points of one run; ``start`` (the final point of the run it continues) offsets samples and minutes."""
     batch = json.loads((run / "train_config.json").read_text())["batch_size"]
     minutes, total = {}, 0.0
-    with open(run / "log.csv", newline="") as handle:
-        for row in csv.DictReader(handle):
-            total += batch / max(float(row["samples_per_s"]), 1e-9) / 60.0
-            minutes[int(row["step"])] = total
+    for row in read_log(run / "log.csv"):
+        total += batch / max(row["samples_per_s"], 1e-9) / 60.0
+        minutes[int(row["step"])] = total
 
     def at(step: int) -> dict:
         # a snapshot named step_N is written after N steps, i.e. after logged step N - 1
@@ -118,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run", action="append", required=True, metavar="LABEL=DIR")
     p.add_argument("--continues", action="append", default=[], metavar="LABEL=PARENT",
                    help="run LABEL was --init from the end of run PARENT: its samples and minutes go on from there")
-    p.add_argument("--baseline", default=None, help="one extra checkpoint, plotted at --init-samples")
+    p.add_argument("--baseline", default=None, help="one extra checkpoint, plotted at --baseline-samples")
     p.add_argument("--baseline-label", default="shipped", help="its label in the JSON and the plot")
     p.add_argument("--init-samples", type=int, default=0, help="samples the runs' --init checkpoint had seen")
     p.add_argument("--baseline-samples", type=int, default=None,
@@ -138,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         points.append({"label": args.baseline_label, "step": 0, "samples": seen,
                        **evaluate_point(Path(args.baseline), Path(args.out) / "baseline", args)})
     parents = dict(spec.partition("=")[::2] for spec in args.continues)
+    if any(not label or not parent for label, parent in parents.items()):
+        p.error(f"--continues: expected LABEL=PARENT, got {args.continues}")
     for spec in args.run:
         label, _, folder = spec.partition("=")
         if not folder:

@@ -29,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default=str(REPO / "examples" / "sample_sequence"))
     parser.add_argument("--split", default="test")
     parser.add_argument("--preset", default="small")
-    parser.add_argument("--ablation", default=None, help="paper ablation row A-G on top of --preset (E: the stage-4 default)")
+    parser.add_argument("--ablation", default=None,
+                        help="paper ablation row A-G on top of --preset (E: the stage-4 default)")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=16)
