@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -36,7 +37,7 @@ from lapose.data.dataset import (EpochTaggedSampler, MixedSampler, NocsInstanceD
                                  collate)
 from lapose.device import resolve_device
 from lapose.formats.atomic import atomic_write, atomic_write_json
-from lapose.losses import PoseTargets, lapose_loss
+from lapose.losses import LossWeights, PoseTargets, lapose_loss
 from lapose.model.checkpoint import (checkpoint_config, load_into, load_scale_checkpoint, save_checkpoint,
                                      save_scale_checkpoint)
 from lapose.model.config import SIZE_HEAD_FEATURES, ScaleNetConfig, ablation_config, preset
@@ -113,8 +114,12 @@ class TrainConfig:
     time_budget_s: float | None = None
     progress: bool = True
     optim: OptimConfig = field(default_factory=OptimConfig)
+    #: Weights of the loss terms (the paper's by default: λ_3D = 0.1 on each NOCS term).
+    loss: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.loss.coord) and self.loss.coord >= 0):
+            raise ValueError(f"loss.coord (--coord-weight) must be a finite number >= 0, got {self.loss.coord!r}")
         if self.init_partial and not self.init:
             raise ValueError("init_partial (--init-partial) needs init (--init): a checkpoint to load from")
         if self.snapshot_every is not None and self.snapshot_every < 1:
@@ -227,11 +232,12 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def pose_losses(model, batch: dict, precision: str = "fp32") -> dict[str, torch.Tensor]:
+def pose_losses(model, batch: dict, precision: str = "fp32",
+                weights: LossWeights = LossWeights()) -> dict[str, torch.Tensor]:
     """All LaPose loss terms of a collated batch (:func:`lapose.data.dataset.collate`).
 
     ``precision`` applies to the network forward only; the outputs are cast to fp32 before the
-    losses (:mod:`lapose.model.precision`)."""
+    losses (:mod:`lapose.model.precision`).  ``weights`` are the terms' weights in ``"total"``."""
 
     cfg = model.config
     with forward_context(batch["coord2d"].device, precision):
@@ -242,7 +248,7 @@ def pose_losses(model, batch: dict, precision: str = "fp32") -> dict[str, torch.
                           symmetric=batch["symmetric"], crop_center=batch["crop_center"],
                           crop_size=batch["crop_size"], box_wh=batch["box_wh"], K=batch["K"],
                           points=batch["points"])
-    return lapose_loss(out, targets, cfg)
+    return lapose_loss(out, targets, cfg, weights)
 
 
 @torch.no_grad()
@@ -501,7 +507,7 @@ def train(config: TrainConfig) -> TrainResult:
     """Train the pose network; writes ``OUT/model.pt`` (see the module docstring)."""
     model = build_training_model(config)
     sample = SampleConfig.for_model(model.config, train=config.dzi, augment=config.augment)
-    run = _Run(config, model, sample, pose_losses, LOSS_TERMS, "pose")
+    run = _Run(config, model, sample, functools.partial(pose_losses, weights=config.loss), LOSS_TERMS, "pose")
 
     def snapshot(path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -78,6 +78,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "grad clip 5); writes OUT/model.pt.")
     p.add_argument("--preset", default="small", help="model preset: paper, small or tiny (default small)")
     p.add_argument("--ablation", default=None, help="paper ablation row A-G on top of the preset")
+    p.add_argument("--coord-weight", type=float, default=0.1, metavar="W",
+                   help="weight of each stream's NOCS uncertainty loss in the total (the paper's λ_3D, default 0.1)")
     p.add_argument("--init", default=None,
                    help="start from this pose checkpoint (fine-tuning; its architecture is kept when its preset "
                         "is --preset)")
@@ -108,6 +110,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _config(args):
     from lapose.data.dataset import SourceSpec
 
+    from lapose.losses import LossWeights
     from lapose.training import OptimConfig, TrainConfig
 
     if args.threads:
@@ -123,6 +126,7 @@ def _config(args):
                        dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
                        augment=not args.no_augment, dzi=not args.no_dzi, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
                        precision=args.precision, progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
+                       loss=LossWeights(coord=getattr(args, "coord_weight", 0.1)),
                        time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min,
                        init_partial=getattr(args, "init_partial", False), size_head=getattr(args, "size_head", None),
                        snapshot_every=getattr(args, "snapshot_every", None),

@@ -150,6 +150,25 @@ def test_pose_losses_are_fp32_under_bf16():
     assert float(terms["total"].detach()) == pytest.approx(float(fp32["total"].detach()), rel=0.05)
 
 
+def test_coord_weight_scales_the_nocs_terms_in_the_total():
+    from lapose.data.dataset import NocsInstanceDataset, SampleConfig, collate
+    from lapose.losses import LossWeights
+    from lapose.model.network import build_model
+
+    model = build_model("tiny", announce=False).eval()
+    ds = NocsInstanceDataset([SourceSpec(str(FIXTURE))], SampleConfig.for_model(model.config), seed=0)
+    batch = collate([ds[i] for i in range(4)])
+    with torch.no_grad():
+        paper = trainer_mod.pose_losses(model, batch, "fp32")
+        heavy = trainer_mod.pose_losses(model, batch, "fp32", LossWeights(coord=1.0))
+    nocs = sum(float(paper[k]) for k in ("coord_conv", "coord_dino"))
+    assert float(paper["total"]) - float(paper["rotation"] + paper["translation"] + paper["size"]
+                                          + paper["point_matching"]) == pytest.approx(0.1 * nocs, rel=1e-5)
+    assert float(heavy["total"]) - float(paper["total"]) == pytest.approx(0.9 * nocs, rel=1e-5)
+    with pytest.raises(ValueError, match="--coord-weight"):
+        _config("unused", loss=LossWeights(coord=float("inf")))
+
+
 @pytest.mark.slow
 def test_persistent_workers_give_the_same_samples_as_fresh_workers(tmp_path):
     # The epoch travels with each index (EpochTaggedSampler), so a worker kept alive across epochs

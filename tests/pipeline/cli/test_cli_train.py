@@ -55,6 +55,9 @@ def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, comm
     (["--snapshot-every", "0"], "--snapshot-every.*>= 1"),
     (["--size-head", "pooled"], "--size-head"),
     (["--train-only", "size_heads"], "--train-only.*no module 'size_heads'"),
+    (["--coord-weight", "-1"], "--coord-weight.*finite number >= 0, got -1"),
+    (["--coord-weight", "nan"], "--coord-weight.*finite number >= 0, got nan"),
+    (["--coord-weight", "heavy"], "--coord-weight.*invalid float value"),
 ])
 def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
     import re
