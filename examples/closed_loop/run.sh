@@ -100,6 +100,10 @@ for s in "${CORRECT_SEEDS[@]}"; do
     | tail -n 1 >> "$OUT/annotations.jsonl"
 done
 
+# How good the exported labels are against the generator's truth (mask overlap, rotation, t/d; model-free).
+"$PYTHON" bench/closed_loop_labels.py --samples "$OUT/samples" --sequences "$DATA/$CORRECT_SET" \
+  --annotations "$OUT/annotations.jsonl" > "$OUT/labels.json"
+
 # 4. Fine-tune from the base model on the exported samples plus replay of the original training data.
 REPLAY_ARGS=()
 if [ -z "$REPLAY" ] && [ "$REPLAY_IMAGES" -gt 0 ]; then

@@ -53,3 +53,8 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     again = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "already holds a run" in again.stderr
+    # The exported labels against the generator's truth (bench/closed_loop_labels.py): every label the
+    # annotator set is the true pose (it copies poses_gt.jsonl), so all of them are within 10°/0.2·d.
+    labels = json.loads((out / "labels.json").read_text())
+    assert labels["corrected_here"]["instances"] == labels["all"]["instances"] == result["corrections"]
+    assert labels["corrected_here"]["within_10deg_0.2d"] == 1.0 and labels["corrected_here"]["median_t_norm"] < 0.01
