@@ -13,6 +13,8 @@
 #   STEPS       fine-tune steps [600 / 60];  TIME_MIN: wall-clock cap of the fine-tune in minutes [15 / 3]
 #   BATCH       fine-tune batch size [16 / 8]
 #   LR          fine-tune peak learning rate [lapose train's default]
+#   COORD_WEIGHT  weight of the NOCS loss in the fine-tune (`lapose train --coord-weight`; the exported NOCS
+#               maps are the category proxy's, docs/closed_loop.md) [lapose train's default]
 #   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
 #   REPLAY      NOCS-layout training root mixed in (the original training data, e.g. /work/data/bench);
 #               empty: a small replay set is rendered by command + seed (REPLAY_IMAGES [64 / 8] images of the
@@ -41,6 +43,7 @@ REPLAY=${REPLAY:-}
 REPLAY_MIX=${REPLAY_MIX:-1}
 TRAIN_ONLY=${TRAIN_ONLY:-}
 LR=${LR:-}
+COORD_WEIGHT=${COORD_WEIGHT:-}
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
   FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
@@ -55,6 +58,12 @@ else
 fi
 if [ ! -f "$BASE" ]; then echo "closed loop: error: base model $BASE not found" >&2; exit 2; fi
 if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
+NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
+for var in LR COORD_WEIGHT; do
+  if [ -n "${!var}" ] && ! [[ "${!var}" =~ $NUMBER ]]; then
+    echo "closed loop: error: $var=${!var} is not a number >= 0 (e.g. $var=0.05)" >&2; exit 2
+  fi
+done
 mkdir -p "$OUT" "$DATA"
 log() { echo "[$(date +%H:%M:%S)] $*"; }
 
@@ -115,6 +124,7 @@ fi
 if [ -n "$REPLAY" ]; then REPLAY_ARGS=(--data "$REPLAY" --mix "1:$REPLAY_MIX"); fi
 TRAIN_ONLY_ARGS=(); for m in $TRAIN_ONLY; do TRAIN_ONLY_ARGS+=(--train-only "$m"); done
 if [ -n "$LR" ]; then TRAIN_ONLY_ARGS+=(--lr "$LR"); fi
+if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"); fi
 log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
   "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \

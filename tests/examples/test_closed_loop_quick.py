@@ -31,7 +31,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
            "SCALE": "", "LOOP_DATA": str(tmp_path / "data"), "FRAMES": "2", "OBJECTS": "2",
            "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "3", "STEPS": "2",
            "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny"),
-           "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002"}
+           "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002", "COORD_WEIGHT": "0.05"}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -44,6 +44,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     assert result["train"]["steps"] == 2 and (out / "train" / "model.pt").is_file()
     train_config = json.loads((out / "train" / "train_config.json").read_text())
     assert train_config["train_only"] == ["pnp_net", "size_head"] and train_config["optim"]["lr"] == 0.002
+    assert train_config["loss"]["coord"] == 0.05
     assert result["before"]["true_instances"] == result["after"]["true_instances"] >= 1
     # Corrections only in the first half (frame 0); the held-out second half (frame 1) is what is scored.
     assert all(c["frame"] == 0 for n in notes for c in n["corrected"])
@@ -58,3 +59,16 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     labels = json.loads((out / "labels.json").read_text())
     assert labels["corrected_here"]["instances"] == labels["all"]["instances"] == result["corrections"]
     assert labels["corrected_here"]["within_10deg_0.2d"] == 1.0 and labels["corrected_here"]["median_t_norm"] < 0.01
+
+
+@pytest.mark.parametrize("var, value", [("COORD_WEIGHT", "heavy"), ("COORD_WEIGHT", "-1"), ("LR", "1e-3x")])
+def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var, value):
+    base = tmp_path / "base.pt"
+    base.write_bytes(b"only checked for existence before the settings")
+    out = tmp_path / "loop"
+    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
+           "LOOP_DATA": str(tmp_path / "data"), var: value}
+    proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and f"closed loop: error: {var}={value} is not a number" in proc.stderr, proc.stderr
+    assert not out.exists() and not (tmp_path / "data").exists()
