@@ -6,6 +6,9 @@
 * :mod:`.ap` — VOC all-point AP.
 * :mod:`.metrics` — the named metrics, :func:`evaluate_results`, ``metrics.json``.
 * :mod:`.curves` — dense AP-vs-threshold curves and :func:`plot_ap_curves` (matplotlib, lazily).
+
+Model diagnostics (torch, imported by name, not here): :mod:`.eval_model` (``lapose eval``),
+:mod:`.nocs_agreement` (did the NOCS head learn coordinates?).
 """
 from .ap import voc_ap
 from .curves import plot_ap_curves
