@@ -51,3 +51,37 @@ def _rot6d_for(batch, out_res, out):
     geometry = (batch["crop_center"], batch["crop_size"], batch["box_wh"], batch["K"], out_res)
     t_norm = decode_translation(out["delta_t"], *geometry)
     return encode_pose(batch["R"], t_norm, *geometry)[0]
+
+
+def _bench_nocs():
+    import importlib.util
+
+    path = Path(__file__).parents[2] / "bench" / "bench_nocs.py"
+    spec = importlib.util.spec_from_file_location("bench_nocs", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_overfit_fits_the_picked_crops(tmp_path, capsys):
+    """``bench_nocs.py --overfit``: training on a few crops drives their μ error down (the diagnostic works)."""
+    import json
+
+    from lapose.model.checkpoint import write_random_checkpoint
+
+    ckpt = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
+    assert _bench_nocs().main(["--ckpt", f"tiny={ckpt}", "--data", str(FIXTURE), "--instances", "2",
+                               "--overfit", "100", "--lr", "3e-3", "--threads", "1"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [line["step"] for line in lines] == [0, 50, 100]
+    assert sum(lines[-1]["mu_conv"]) < 0.6 * sum(lines[0]["mu_conv"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--categories", "cup"], "unknown ['cup']"),
+    (["--overfit", "5", "--ckpt", "b=x.pt"], "exactly one --ckpt"),
+])
+def test_bench_refuses_bad_options(args, message, capsys):
+    with pytest.raises(SystemExit):
+        _bench_nocs().main(["--ckpt", "a=x.pt", "--data", str(FIXTURE), *args])
+    assert message in capsys.readouterr().err
