@@ -1,9 +1,9 @@
 """The bundled sample with the bundled default model: poses agree with the sequence's ground truth.
 
-Tolerances come from the measured accuracy of the default model (stage 5, conv stream only) on this
+Tolerances come from the measured accuracy of the default model (stage 6, conv stream only) on this
 sample with its GT masks (docs/benchmarks.md, "Pose accuracy of the default model on the sample"):
-median rotation error 11.4°, translation error 7.7 cm, ‖t/d error‖ 0.41, relative scale error
-7.7 % and 25.0 % of objects within 10° and 0.2·d.  A random ``tiny`` model measured 82°, 22 cm, 0.74
+median rotation error 11.1°, translation error 7.9 cm, ‖t/d error‖ 0.35, relative scale error
+7.7 % and 30.2 % of objects within 10° and 0.2·d.  A random ``tiny`` model measured 82°, 22 cm, 0.74
 and 37 % on a generated sequence, so this test fails if the checkpoint were untrained.
 Skipped when the sample
 or the default model is not in the checkout.
@@ -23,14 +23,15 @@ SAMPLE = Path(__file__).resolve().parents[3] / "examples" / "sample_sequence"
 DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
 
 #: Measured on the sample with the default model (see docs/benchmarks.md) plus a ~10-15 % margin
-#: (15 Dec 2026, stage 5: 11.4°, 7.7 cm, 0.41, 7.7 %; stage 4 measured 11.7°, 10.1 cm, 0.42, 7.8 %,
-#: stage 3 13.2°, 9.5 cm, 0.32, 7.7 %).
-MAX_MEDIAN_ROT_DEG = 12.5
+#: (15 Dec 2026, stage 6: 11.1°, 7.9 cm, 0.35, 7.7 %; stage 5 measured 11.4°, 7.7 cm, 0.41, 7.7 %,
+#: stage 4 11.7°, 10.1 cm, 0.42, 7.8 %, stage 3 13.2°, 9.5 cm, 0.32, 7.7 %).
+MAX_MEDIAN_ROT_DEG = 12.2
 MAX_MEDIAN_T_CM = 9.0
-MAX_MEDIAN_T_NORM = 0.46
+MAX_MEDIAN_T_NORM = 0.40
 MAX_MEDIAN_D_REL = 0.088
-#: Share of the 96 objects within 10° and 0.2·d (measured 25.0 %: 24 objects; stage 3: 7.3 %); at least 22.
-MIN_SHARE_10DEG_02D = 0.22
+#: Share of the 96 objects within 10° and 0.2·d (measured 30.2 %: 29 objects; stage 5: 25.0 %, stage 3:
+#: 7.3 %); at least 26.
+MIN_SHARE_10DEG_02D = 0.26
 
 
 @pytest.mark.slow
