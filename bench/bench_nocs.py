@@ -35,7 +35,7 @@ from lapose.data.dataset import NocsInstanceDataset, SampleConfig, SourceSpec, c
 from lapose.evaluation.nocs_agreement import nocs_map_errors  # noqa: E402
 from lapose.losses.total import LossWeights  # noqa: E402
 from lapose.model.checkpoint import load_checkpoint  # noqa: E402
-from lapose.training.trainer import pose_losses  # noqa: E402
+from lapose.training.trainer import batch_outputs, pose_losses  # noqa: E402
 from pipeline.cli.train import parse_frame_size  # noqa: E402
 
 
@@ -44,8 +44,7 @@ def batch_errors(model, batch: dict) -> dict[str, torch.Tensor]:
     was = model.training
     model.eval()
     with torch.no_grad():
-        out = model(rgb_conv=batch.get("rgb_conv"), rgb_dino=batch.get("rgb_dino"), coord2d=batch["coord2d"],
-                    mask=batch["mask"], cat_index=batch["cat_index"])
+        out = batch_outputs(model, batch)
     model.train(was)
     return nocs_map_errors(out, batch, model.config.out_res)
 
@@ -75,7 +74,10 @@ def overfit(model, samples: list[dict], steps: int, lr: float, coord_weight: flo
 
 
 def pick_samples(ds, count: int, seed: int, categories: list[str] | None, asymmetric_only: bool) -> list[dict]:
-    """Up to ``count`` samples in a seeded random order, of ``categories`` only (all when None)."""
+    """Up to ``count`` samples in a seeded random order, of ``categories`` only (all when None).
+
+    The order is ``RandomState(seed).permutation``, so with no filter these are the crops that
+    ``RandomState(seed).choice(len(ds), count, replace=False)`` draws."""
     wanted = None if categories is None else {CATEGORIES.index(c) for c in categories}
     samples = []
     for i in np.random.RandomState(seed).permutation(len(ds)):
@@ -116,28 +118,25 @@ def main(argv: list[str] | None = None) -> int:
         if not path:
             p.error(f"--ckpt {spec!r}: expected LABEL=CKPT")
         specs.append((label, path))
+    if args.instances < 1:
+        p.error(f"--instances {args.instances}: expected a number of crops ≥ 1")
     if args.overfit < 0 or (args.overfit and len(specs) != 1):
         p.error("--overfit: expected a number of steps ≥ 0 and exactly one --ckpt")
     for label, path in specs:
         model = load_checkpoint(path).model.eval()
         ds = NocsInstanceDataset([SourceSpec(args.data, split=args.split, frame_size=parse_frame_size(args.frame_size))],
                                  SampleConfig.for_model(model.config, train=False), seed=args.seed)
-        if wanted is not None or args.overfit:
-            samples = pick_samples(ds, args.instances, args.seed, wanted, asymmetric_only=bool(args.overfit))
-            if args.overfit:
-                overfit(model, samples, args.overfit, args.lr, args.coord_weight, args.seed)
-                return 0
-            picked = None
-        else:
-            picked = np.random.RandomState(args.seed).choice(len(ds), min(args.instances, len(ds)), replace=False)
-            samples = None
+        samples = pick_samples(ds, args.instances, args.seed, wanted, asymmetric_only=bool(args.overfit))
+        if not samples:
+            p.error(f"{args.data} ({args.split}): no crops match --categories {args.categories}"
+                    + (" (asymmetric instances only, for --overfit)" if args.overfit else ""))
+        if args.overfit:
+            overfit(model, samples, args.overfit, args.lr, args.coord_weight, args.seed)
+            return 0
         per_key: dict[str, list[torch.Tensor]] = {}
         categories: list[torch.Tensor] = []
-        count = len(samples) if samples is not None else len(picked)
-        for start in range(0, count, args.batch_size):
-            chunk = (samples[start:start + args.batch_size] if samples is not None
-                     else [ds[int(i)] for i in picked[start:start + args.batch_size]])
-            batch = collate(chunk)
+        for start in range(0, len(samples), args.batch_size):
+            batch = collate(samples[start:start + args.batch_size])
             for key, value in batch_errors(model, batch).items():
                 per_key.setdefault(key, []).append(value)
             categories.append(batch["cat_index"])

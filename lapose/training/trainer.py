@@ -232,6 +232,17 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
+def batch_outputs(model, batch: dict, precision: str = "fp32") -> dict[str, torch.Tensor]:
+    """The network's outputs for a collated batch (:func:`lapose.data.dataset.collate`), cast to fp32.
+
+    ``precision`` applies to the forward only (:mod:`lapose.model.precision`); gradients flow
+    unless the caller disables them."""
+    with forward_context(batch["coord2d"].device, precision):
+        out = model(rgb_conv=batch.get("rgb_conv"), rgb_dino=batch.get("rgb_dino"), coord2d=batch["coord2d"],
+                    mask=batch["mask"], cat_index=batch["cat_index"])
+    return outputs_to_fp32(out)
+
+
 def pose_losses(model, batch: dict, precision: str = "fp32",
                 weights: LossWeights = LossWeights()) -> dict[str, torch.Tensor]:
     """All LaPose loss terms of a collated batch (:func:`lapose.data.dataset.collate`).
@@ -240,10 +251,7 @@ def pose_losses(model, batch: dict, precision: str = "fp32",
     losses (:mod:`lapose.model.precision`).  ``weights`` are the terms' weights in ``"total"``."""
 
     cfg = model.config
-    with forward_context(batch["coord2d"].device, precision):
-        out = model(rgb_conv=batch.get("rgb_conv"), rgb_dino=batch.get("rgb_dino"), coord2d=batch["coord2d"],
-                    mask=batch["mask"], cat_index=batch["cat_index"])
-    out = outputs_to_fp32(out)
+    out = batch_outputs(model, batch, precision)
     targets = PoseTargets(nocs=batch["nocs"], mask=batch["mask_gt"], R=batch["R"], t=batch["t"], size=batch["size"],
                           symmetric=batch["symmetric"], crop_center=batch["crop_center"],
                           crop_size=batch["crop_size"], box_wh=batch["box_wh"], K=batch["K"],

@@ -80,8 +80,27 @@ def test_bench_overfit_fits_the_picked_crops(tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["--categories", "cup"], "unknown ['cup']"),
     (["--overfit", "5", "--ckpt", "b=x.pt"], "exactly one --ckpt"),
+    (["--instances", "0"], "expected a number of crops ≥ 1"),
 ])
 def test_bench_refuses_bad_options(args, message, capsys):
     with pytest.raises(SystemExit):
         _bench_nocs().main(["--ckpt", "a=x.pt", "--data", str(FIXTURE), *args])
     assert message in capsys.readouterr().err
+
+
+def test_bench_refuses_a_selection_with_no_crops(tmp_path, capsys):
+    """A category the split does not hold: a clear error, not a crash on an empty batch."""
+    from lapose.model.checkpoint import write_random_checkpoint
+
+    ckpt = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
+    ds = NocsInstanceDataset([SourceSpec(str(FIXTURE), split="train")],
+                             SampleConfig.for_model(build_model("tiny", announce=False).config, train=False), seed=0)
+    present = {int(ds[i]["cat_index"]) for i in range(len(ds))}
+    from lapose.categories import CATEGORIES
+
+    absent = [c for k, c in enumerate(CATEGORIES) if k not in present]
+    assert absent, "the fixture was expected to lack a category (it has no mug)"
+    with pytest.raises(SystemExit):
+        _bench_nocs().main(["--ckpt", f"tiny={ckpt}", "--data", str(FIXTURE), "--split", "train",
+                            "--categories", absent[0]])
+    assert "no crops match --categories" in capsys.readouterr().err
