@@ -8,7 +8,9 @@ A checkpoint is a ``torch.save`` dict, loaded with ``weights_only=True``:
   ``architecture`` (a hash of the config's architecture and of every parameter name/shape);
 * ``category_mean_sizes`` (6, 3) metres, ``frozen_streams``;
 * ``state_dict`` — every tensor of the network, including a frozen DINOv2 stream;
-* ``scale_net`` — optional ``{"config_json", "state_dict"}``.
+* ``scale_net`` — optional ``{"config_json", "state_dict"}``;
+* ``depth_calibration_json`` — optional per-category factors on t/d (:mod:`.calibration`), applied at
+  inference; training (``--init``, ``--resume``) ignores them.
 
 Files are written atomically (temp file in the same folder, then ``os.replace``).
 """
@@ -24,6 +26,7 @@ import torch
 from lapose import __version__
 from lapose.formats.atomic import atomic_write
 
+from .calibration import DepthCalibration
 from .config import ModelConfig, ScaleNetConfig, preset
 from .network import LaPoseNet
 from .scale_net import ScaleNet
@@ -58,10 +61,11 @@ def _scale_entry(scale_net: ScaleNet) -> dict:
 
 
 def save_checkpoint(path: str | os.PathLike, model: LaPoseNet, scale_net: ScaleNet | None = None,
-                    extra: dict | None = None) -> None:
+                    extra: dict | None = None, depth_calibration: DepthCalibration | None = None) -> None:
     """Write ``model`` (and optionally ``scale_net``) to ``path`` atomically.
 
-    ``extra`` (JSON-serialisable: e.g. training step, data description) is stored as JSON.
+    ``extra`` (JSON-serialisable: e.g. training step, data description) is stored as JSON;
+    ``depth_calibration`` (:mod:`.calibration`) is stored beside the weights when given.
     """
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     obj = {
@@ -77,6 +81,8 @@ def save_checkpoint(path: str | os.PathLike, model: LaPoseNet, scale_net: ScaleN
         "scale_net": _scale_entry(scale_net) if scale_net is not None else None,
         "extra_json": json.dumps(extra or {}),
     }
+    if depth_calibration is not None:
+        obj["depth_calibration_json"] = json.dumps(depth_calibration.to_dict())
     _atomic_save(obj, path)
 
 
@@ -128,6 +134,8 @@ class LoadedCheckpoint:
     config: ModelConfig
     lapose_version: str
     extra: dict = field(default_factory=dict)
+    #: The checkpoint's depth calibration (already set on ``model.depth_scale``), or ``None``.
+    depth_calibration: DepthCalibration | None = None
 
 
 def _build_scale_net(entry: dict, path: str) -> ScaleNet:
@@ -158,12 +166,17 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         raise ValueError(f"checkpoint {path} (preset {obj.get('preset')!r}) does not match the architecture "
                          f"its config describes: {problem}")
     model.load_state_dict(obj["state_dict"])
+    calibration = None
+    if obj.get("depth_calibration_json"):
+        calibration = DepthCalibration.from_dict(json.loads(obj["depth_calibration_json"]),
+                                                 f"{path}: depth_calibration_json")
+        model.depth_scale, model.depth_edges = calibration.tensors()
     scale = _build_scale_net(obj["scale_net"], path) if obj.get("scale_net") else None
     model.to(device).eval()
     if scale is not None:
         scale.to(device).eval()
-    return LoadedCheckpoint(model, scale, config, str(obj.get("lapose_version")), json.loads(obj.get("extra_json",
-                                                                                                   "{}")))
+    return LoadedCheckpoint(model, scale, config, str(obj.get("lapose_version")),
+                            json.loads(obj.get("extra_json", "{}")), calibration)
 
 
 def _read_pose(path: str | os.PathLike) -> dict:

@@ -26,6 +26,7 @@ from lapose.data.crop import inference_crop, instance_inputs, normalise_rgb
 from lapose.formats.detections import InstanceDetection
 from lapose.geometry import Intrinsics
 
+from .calibration import depth_factors
 from .checkpoint import load_checkpoint, load_scale_checkpoint, save_checkpoint, write_random_checkpoint
 from .config import ModelConfig
 from .decoding import decode_pose, normalise_size
@@ -104,8 +105,23 @@ def forward_poses(model: LaPoseNet, scale_net: ScaleNet | None, inputs: dict[str
     cat, wh = inputs["cat_index"], inputs["box_wh"]
     R, t_dec = decode_pose(out["rot6d"], out["delta_t"], inputs["crop_center"], inputs["crop_size"], wh,
                            inputs["K"], cfg.out_res)
+    mask = inputs["mask"].float()
+    area = mask.sum(dim=(1, 2, 3))
+    res: dict[str, torch.Tensor] = {}
+    variances = []
+    for stream in ("conv", "dino"):
+        key = f"log_var_{stream}"
+        if key in out:
+            var = out[key].exp()
+            masked = (var * mask).sum(dim=(1, 2, 3)) / area.clamp_min(1)
+            res[f"var_{stream}"] = torch.where(area > 0, masked, var.mean(dim=(1, 2, 3)))
+            variances.append(res[f"var_{stream}"])
+    confidence = (pose_confidence(torch.stack(variances, dim=1)) if variances
+                  else torch.ones(len(cat), dtype=torch.float32, device=device))
     if cfg.scale_agnostic:
-        t_norm, s_norm = t_dec, normalise_size(out["size"])
+        # The depth calibration moves each object along its own viewing ray (factor 1 when uncalibrated).
+        factor = depth_factors(model.depth_scale, model.depth_edges, cat, confidence)
+        t_norm, s_norm = t_dec * factor[:, None], normalise_size(out["size"])
         if scale_net is not None:
             with forward_context(device, precision):
                 d = scale_net(inputs["scale_crop"], inputs["scale_full"], cat, wh)
@@ -116,19 +132,7 @@ def forward_poses(model: LaPoseNet, scale_net: ScaleNet | None, inputs: dict[str
     else:  # ablation B: the network predicts metric translation and size directly
         d = out["size"].norm(dim=1).clamp_min(MIN_DIAGONAL_M)
         t_norm, s_norm = t_dec / d[:, None], out["size"] / d[:, None]
-    res: dict[str, torch.Tensor] = {"R": R, "t_norm": t_norm, "s_norm": s_norm, "d": d}
-    mask = inputs["mask"].float()
-    area = mask.sum(dim=(1, 2, 3))
-    variances = []
-    for stream in ("conv", "dino"):
-        key = f"log_var_{stream}"
-        if key in out:
-            var = out[key].exp()
-            masked = (var * mask).sum(dim=(1, 2, 3)) / area.clamp_min(1)
-            res[f"var_{stream}"] = torch.where(area > 0, masked, var.mean(dim=(1, 2, 3)))
-            variances.append(res[f"var_{stream}"])
-    res["confidence"] = (pose_confidence(torch.stack(variances, dim=1)) if variances
-                         else torch.ones_like(d))
+    res.update(R=R, t_norm=t_norm, s_norm=s_norm, d=d, confidence=confidence)
     if keep_maps:
         for key in ("mu_conv", "mu_dino", "log_var_conv", "log_var_dino"):
             if key in out:

@@ -77,6 +77,12 @@ class LaPoseNet(nn.Module):
                              f"{table.shape[0]} rows")
         #: Category mean extents in metres (6, 3), saved with the model.
         self.register_buffer("mean_sizes", table)
+        #: Depth calibration applied at inference (:mod:`lapose.model.calibration`): factors on t/d per
+        #: category and confidence bin (C, B), and the bins' inner confidence edges (C, B − 1).  One bin of
+        #: factor 1 unless a calibrated checkpoint is loaded; not in the state dict (the checkpoint stores
+        #: the calibration beside it, and training never uses it).
+        self.register_buffer("depth_scale", torch.ones(config.num_categories, 1), persistent=False)
+        self.register_buffer("depth_edges", torch.zeros(config.num_categories, 0), persistent=False)
 
     # -- weights --------------------------------------------------------------------------
     def load_backbone_weights(self, dino: str | os.PathLike | None = None,

@@ -35,6 +35,39 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="do not print the tables")
     p.set_defaults(func=run)
 
+    c = subparsers.add_parser(
+        "calibrate-depth", help="fit the per-category depth calibration of a pose checkpoint on training images",
+        description="Fit one factor per category on t/d (the median of z_gt/z_pred; models/README.md, 'Depth "
+                    "calibration') from 'lapose eval --ckpt CKPT --split train' output, and write CKPT with the "
+                    "factors to --out (the input checkpoint is never changed).")
+    c.add_argument("--ckpt", required=True, help="the (uncalibrated) pose checkpoint that --eval evaluated")
+    c.add_argument("--eval", required=True, dest="eval_dir",
+                   help="output folder of lapose eval --ckpt CKPT --split train (results.pkl, eval_summary.json)")
+    c.add_argument("--out", required=True, help="calibrated checkpoint file to write")
+    c.add_argument("--confidence-bins", type=int, default=None,
+                   help="equal-count confidence bins per category, one factor each [3]")
+    c.add_argument("--min-instances", type=int, default=None,
+                   help="fewest matched crops per bin for a category to be fitted (others keep 1.0) [30]")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    c.set_defaults(func=run_calibrate)
+
+
+def run_calibrate(args) -> int:
+    from lapose.evaluation.calibration import calibrate_checkpoint
+    from lapose.model.calibration import CONFIDENCE_BINS, MIN_INSTANCES
+
+    bins = CONFIDENCE_BINS if args.confidence_bins is None else args.confidence_bins
+    min_instances = MIN_INSTANCES if args.min_instances is None else args.min_instances
+    for flag, value in (("--confidence-bins", bins), ("--min-instances", min_instances)):
+        if value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    calibration = calibrate_checkpoint(args.ckpt, args.eval_dir, args.out, bins, min_instances, args.overwrite)
+    for (name, factors), n in zip(calibration.by_name().items(), calibration.instances):
+        shown = " ".join(f"{f:.4f}" for f in factors)
+        print(f"  {name:7s} factors {shown}" + (f" ({n} crops)" if n else " (not fitted: too few crops)"))
+    print(f"factors per confidence bin, lowest confidence first; wrote {args.out}")
+    return 0
+
 
 def run(args) -> int:
     from lapose.evaluation.eval_model import EvalConfig, evaluate_model
