@@ -83,8 +83,9 @@ def calibrate_checkpoint(ckpt: str | os.PathLike, eval_dir: str | os.PathLike, o
     """Write ``out``: checkpoint ``ckpt`` plus the depth calibration fitted on ``eval_dir``.
 
     ``eval_dir`` is a ``lapose eval`` output folder (``results.pkl``, ``eval_summary.json``) of this
-    very checkpoint on training images with ground-truth masks.  Everything is checked before anything is written; ``ckpt``
-    is only read, and ``out`` is written atomically (an existing ``out`` needs ``overwrite``).
+    very checkpoint on training images with ground-truth masks.  Everything is checked before
+    anything is written; ``ckpt`` is only read, and ``out`` is written atomically (an existing
+    ``out`` needs ``overwrite``).
     """
     ckpt, eval_dir, out = os.fspath(ckpt), os.fspath(eval_dir), os.fspath(out)
     if os.path.exists(out) and os.path.realpath(out) == os.path.realpath(ckpt):
