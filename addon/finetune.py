@@ -4,7 +4,7 @@ Everything with a model runs in the installed ``lapose`` command (an add-on pref
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
     lapose train --init BASE --data WORK/samples [--data REPLAY --mix S:R] --out WORK/train
-                 --max-steps N --frame-size WxH --precision auto
+                 --max-steps N --frame-size WxH --precision auto --keep-depth-calibration
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
                (+ the options of the run whose poses were imported: its manifest.json)
 
@@ -145,7 +145,7 @@ class FineTunePlan:
         cmd += ["--out", self.train_out, "--max-steps", str(self.steps), "--epochs", "1000",
                 "--batch-size", str(self.batch_size), "--frame-size", f"{self.frame_size[0]}x{self.frame_size[1]}",
                 "--warmup-steps", str(max(1, min(20, self.steps // 10))), "--workers", "1",
-                "--precision", "auto", "--no-progress"]
+                "--precision", "auto", "--keep-depth-calibration", "--no-progress"]
         if self.threads:
             cmd += ["--threads", str(self.threads)]
         return cmd

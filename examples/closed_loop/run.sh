@@ -113,7 +113,8 @@ done
 "$PYTHON" bench/closed_loop_labels.py --samples "$OUT/samples" --sequences "$DATA/$CORRECT_SET" \
   --annotations "$OUT/annotations.jsonl" > "$OUT/labels.json"
 
-# 4. Fine-tune from the base model on the exported samples plus replay of the original training data.
+# 4. Fine-tune from the base model on the exported samples plus replay of the original training data.  A few
+#    minutes of fine-tuning keep the base's depth calibration (lapose calibrate-depth), as the add-on's does.
 REPLAY_ARGS=()
 if [ -z "$REPLAY" ] && [ "$REPLAY_IMAGES" -gt 0 ]; then
   REPLAY="$DATA/replay"
@@ -128,7 +129,7 @@ if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"
 log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
   "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
-  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --precision auto \
+  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --precision auto --keep-depth-calibration \
   --no-progress | tail -n 1 > "$OUT/train.json"
 
 # 5. Held-out footage again, with the fine-tuned model; score both.

@@ -166,10 +166,8 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         raise ValueError(f"checkpoint {path} (preset {obj.get('preset')!r}) does not match the architecture "
                          f"its config describes: {problem}")
     model.load_state_dict(obj["state_dict"])
-    calibration = None
-    if obj.get("depth_calibration_json"):
-        calibration = DepthCalibration.from_dict(json.loads(obj["depth_calibration_json"]),
-                                                 f"{path}: depth_calibration_json")
+    calibration = read_depth_calibration(path)
+    if calibration is not None:
         model.depth_scale, model.depth_edges = calibration.tensors()
     scale = _build_scale_net(obj["scale_net"], path) if obj.get("scale_net") else None
     model.to(device).eval()
@@ -186,6 +184,15 @@ def _read_pose(path: str | os.PathLike) -> dict:
         raise ValueError(f"{os.fspath(path)} has format {obj['format']!r}; expected a pose checkpoint "
                          f"({POSE_FORMAT!r})")
     return obj
+
+
+def read_depth_calibration(path: str | os.PathLike) -> DepthCalibration | None:
+    """The depth calibration stored in pose checkpoint ``path``, or ``None`` (no model is built)."""
+    obj = _read_pose(path)
+    if not obj.get("depth_calibration_json"):
+        return None
+    return DepthCalibration.from_dict(json.loads(obj["depth_calibration_json"]),
+                                      f"{os.fspath(path)}: depth_calibration_json")
 
 
 def checkpoint_config(path: str | os.PathLike) -> ModelConfig:

@@ -38,8 +38,9 @@ from lapose.data.dataset import (EpochTaggedSampler, MixedSampler, NocsInstanceD
 from lapose.device import resolve_device
 from lapose.formats.atomic import atomic_write, atomic_write_json
 from lapose.losses import LossWeights, PoseTargets, lapose_loss
-from lapose.model.checkpoint import (checkpoint_config, load_into, load_scale_checkpoint, save_checkpoint,
-                                     save_scale_checkpoint)
+from lapose.model.calibration import DepthCalibration
+from lapose.model.checkpoint import (checkpoint_config, load_into, load_scale_checkpoint, read_depth_calibration,
+                                     save_checkpoint, save_scale_checkpoint)
 from lapose.model.config import SIZE_HEAD_FEATURES, ScaleNetConfig, ablation_config, preset
 from lapose.model.network import build_model
 from lapose.model.precision import forward_context, outputs_to_fp32, resolve_precision
@@ -87,6 +88,10 @@ class TrainConfig:
     #: With ``init``: load only the tensors whose name and shape match (an architecture change,
     #: e.g. a new size head); the rest keep their fresh initialisation and are logged.
     init_partial: bool = False
+    #: With ``init``: write ``init``'s depth calibration (:mod:`lapose.model.calibration`) into this
+    #: run's checkpoints.  Right for a short fine-tune; a long run changes the depth the factors
+    #: correct, so by default they are dropped (with a warning) and fitted again afterwards.
+    keep_depth_calibration: bool = False
     #: Override of the preset's (or the init checkpoint's) ``size_head_features``.
     size_head: str | None = None
     #: Every this many epochs, also write a loadable checkpoint ``OUT/snapshots/step_NNNNNNN.pt``
@@ -122,6 +127,9 @@ class TrainConfig:
             raise ValueError(f"loss.coord (--coord-weight) must be a finite number >= 0, got {self.loss.coord!r}")
         if self.init_partial and not self.init:
             raise ValueError("init_partial (--init-partial) needs init (--init): a checkpoint to load from")
+        if self.keep_depth_calibration and not self.init:
+            raise ValueError("keep_depth_calibration (--keep-depth-calibration) needs init (--init): a calibrated "
+                             "checkpoint to take the calibration from")
         if self.snapshot_every is not None and self.snapshot_every < 1:
             raise ValueError(f"snapshot_every (--snapshot-every) must be >= 1 epoch, got {self.snapshot_every}")
         if self.size_head is not None and self.size_head not in SIZE_HEAD_FEATURES:
@@ -511,22 +519,41 @@ def build_training_model(config: TrainConfig):
     return model
 
 
+def carried_depth_calibration(config: TrainConfig) -> DepthCalibration | None:
+    """The depth calibration this run writes into its checkpoints: ``init``'s with
+    ``keep_depth_calibration``, else none (a calibrated ``init`` is then named in a warning)."""
+    if not config.init:
+        return None
+    calibration = read_depth_calibration(config.init)
+    if calibration is None:
+        if config.keep_depth_calibration:
+            logger.info("--keep-depth-calibration: %s has no depth calibration; nothing to keep", config.init)
+        return None
+    if not config.keep_depth_calibration:
+        logger.warning("%s is depth-calibrated; its factors are not written into this run's checkpoints (they "
+                       "belong to those weights): fit them again with lapose calibrate-depth, or pass "
+                       "--keep-depth-calibration for a short fine-tune", config.init)
+        return None
+    return calibration
+
+
 def train(config: TrainConfig) -> TrainResult:
     """Train the pose network; writes ``OUT/model.pt`` (see the module docstring)."""
     model = build_training_model(config)
+    calibration = carried_depth_calibration(config)
     sample = SampleConfig.for_model(model.config, train=config.dzi, augment=config.augment)
     run = _Run(config, model, sample, functools.partial(pose_losses, weights=config.loss), LOSS_TERMS, "pose")
 
     def snapshot(path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         # save_checkpoint copies the weights to the CPU itself; the model stays on its device.
-        save_checkpoint(path, model, extra=_provenance(config, run))
+        save_checkpoint(path, model, extra=_provenance(config, run), depth_calibration=calibration)
 
     run.save_snapshot = snapshot
 
     def final() -> str:
         path = str(Path(config.out) / "model.pt")
-        save_checkpoint(path, model.cpu(), extra=_provenance(config, run))
+        save_checkpoint(path, model.cpu(), extra=_provenance(config, run), depth_calibration=calibration)
         return path
 
     result = run.run(final)

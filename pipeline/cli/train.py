@@ -86,6 +86,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--init-partial", action="store_true",
                    help="with --init: load the tensors whose name and shape match; new or changed modules (e.g. "
                         "another --size-head) start fresh")
+    p.add_argument("--keep-depth-calibration", action="store_true",
+                   help="with --init: keep its depth calibration (lapose calibrate-depth) in this run's checkpoints; "
+                        "right for a short fine-tune (default: dropped, fit it again after training)")
     p.add_argument("--size-head", choices=SIZE_HEAD_FEATURES, default=None,
                    help="size head input: both/conv = pooled stream features (paper/official code), geometry = a "
                         "conv net on the NOCS/PnP maps (default: the preset's or the --init checkpoint's)")
@@ -129,6 +132,7 @@ def _config(args):
                        loss=LossWeights(coord=getattr(args, "coord_weight", 0.1)),
                        time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min,
                        init_partial=getattr(args, "init_partial", False), size_head=getattr(args, "size_head", None),
+                       keep_depth_calibration=getattr(args, "keep_depth_calibration", False),
                        snapshot_every=getattr(args, "snapshot_every", None),
                        train_only=tuple(getattr(args, "train_only", None) or ()))
 

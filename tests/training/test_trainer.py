@@ -215,3 +215,24 @@ def test_train_only_updates_the_named_module_and_freezes_the_rest(tmp_path):
                                     for k, v in after.items() if k.startswith("size_head.fc2"))
     with pytest.raises(ValueError, match="no module 'size_heads'.*size_head"):
         train(_config(tmp_path / "bad", train_only=("size_heads",)))
+
+
+def test_a_calibrated_init_is_dropped_unless_kept(tmp_path, caplog):
+    """Depth calibration of an --init checkpoint: not carried by default (warned), carried with
+    keep_depth_calibration; keeping needs an init."""
+    from lapose.model.calibration import DepthCalibration
+    from lapose.model.checkpoint import save_checkpoint
+
+    base = train(_config(tmp_path / "base", epochs=1))
+    cal = DepthCalibration(((0.9,),) + ((1.0,),) * 5, ((),) * 6, (40,) + (0,) * 5, "unit test")
+    calibrated = tmp_path / "calibrated.pt"
+    loaded = load_checkpoint(base.final)
+    save_checkpoint(calibrated, loaded.model, depth_calibration=cal)
+    with caplog.at_level("WARNING", logger="lapose.training"):
+        dropped = train(_config(tmp_path / "dropped", epochs=1, init=str(calibrated)))
+    assert load_checkpoint(dropped.final).depth_calibration is None
+    assert "is depth-calibrated" in caplog.text and "--keep-depth-calibration" in caplog.text
+    kept = train(_config(tmp_path / "kept", epochs=1, init=str(calibrated), keep_depth_calibration=True))
+    assert load_checkpoint(kept.final).depth_calibration == cal
+    with pytest.raises(ValueError, match="needs init"):
+        _config(tmp_path / "x", keep_depth_calibration=True)
