@@ -1,6 +1,8 @@
 """Shared pytest set-up: keep Blender and caches out of the user's home; shared small fixtures."""
+import importlib.util
 import os
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,3 +28,18 @@ def _pose_frame(index=0, n=2):
 def pose_frame():
     """Factory of small ``FramePoses`` records: ``pose_frame(index=0, n=2)``."""
     return _pose_frame
+
+
+def _load_bench(name: str):
+    """The module of ``bench/<name>.py`` (the benchmarks are scripts, not a package)."""
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def bench_script():
+    """Loader of a benchmark script's module: ``bench_script("bench_nocs").main([...])``."""
+    return _load_bench

@@ -131,16 +131,6 @@ def test_pairs_refuse_held_out_images_and_records_without_boxes():
         fit_from_results([_record("train/00000/0000")])
 
 
-def _bench():
-    import importlib.util
-
-    path = Path(__file__).parents[2] / "bench" / "bench_depth_calibration.py"
-    spec = importlib.util.spec_from_file_location("bench_depth_calibration", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _biased_results(folder: Path, images=60, factor=0.8, seed=0) -> Path:
     """Training-image records whose mug depths are all 1/factor too far (everything else exact)."""
     from lapose.formats.nocs_results import write_results
@@ -164,9 +154,9 @@ def _biased_results(folder: Path, images=60, factor=0.8, seed=0) -> Path:
     return folder
 
 
-def test_bench_fits_on_the_first_images_and_scores_the_rest(tmp_path, capsys):
+def test_bench_fits_on_the_first_images_and_scores_the_rest(tmp_path, capsys, bench_script):
     train = _biased_results(tmp_path / "train")
-    assert _bench().main(["--train-eval", str(train), "--fit-images", "40", "--bins", "1,2",
+    assert bench_script("bench_depth_calibration").main(["--train-eval", str(train), "--fit-images", "40", "--bins", "1,2",
                           "--min-instances", "5"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [r["variant"] for r in rows] == ["uncalibrated", "1 bin(s)", "2 bin(s)"]
@@ -180,8 +170,8 @@ def test_bench_fits_on_the_first_images_and_scores_the_rest(tmp_path, capsys):
     (["--bins", "0"], "must be >= 1"),
     (["--fit-images", "60"], "--fit-images must be between 1 and 59"),
 ])
-def test_bench_refuses_bad_options(tmp_path, args, message, capsys):
+def test_bench_refuses_bad_options(tmp_path, args, message, capsys, bench_script):
     train = _biased_results(tmp_path / "train")
     with pytest.raises(SystemExit):
-        _bench().main(["--train-eval", str(train), *args])
+        bench_script("bench_depth_calibration").main(["--train-eval", str(train), *args])
     assert message in capsys.readouterr().err

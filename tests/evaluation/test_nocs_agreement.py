@@ -53,24 +53,14 @@ def _rot6d_for(batch, out_res, out):
     return encode_pose(batch["R"], t_norm, *geometry)[0]
 
 
-def _bench_nocs():
-    import importlib.util
-
-    path = Path(__file__).parents[2] / "bench" / "bench_nocs.py"
-    spec = importlib.util.spec_from_file_location("bench_nocs", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_bench_overfit_fits_the_picked_crops(tmp_path, capsys):
+def test_bench_overfit_fits_the_picked_crops(tmp_path, capsys, bench_script):
     """``bench_nocs.py --overfit``: training on a few crops drives their μ error down (the diagnostic works)."""
     import json
 
     from lapose.model.checkpoint import write_random_checkpoint
 
     ckpt = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
-    assert _bench_nocs().main(["--ckpt", f"tiny={ckpt}", "--data", str(FIXTURE), "--instances", "2",
+    assert bench_script("bench_nocs").main(["--ckpt", f"tiny={ckpt}", "--data", str(FIXTURE), "--instances", "2",
                                "--overfit", "100", "--lr", "3e-3", "--threads", "1"]) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [line["step"] for line in lines] == [0, 50, 100]
@@ -82,13 +72,13 @@ def test_bench_overfit_fits_the_picked_crops(tmp_path, capsys):
     (["--overfit", "5", "--ckpt", "b=x.pt"], "exactly one --ckpt"),
     (["--instances", "0"], "expected a number of crops ≥ 1"),
 ])
-def test_bench_refuses_bad_options(args, message, capsys):
+def test_bench_refuses_bad_options(args, message, capsys, bench_script):
     with pytest.raises(SystemExit):
-        _bench_nocs().main(["--ckpt", "a=x.pt", "--data", str(FIXTURE), *args])
+        bench_script("bench_nocs").main(["--ckpt", "a=x.pt", "--data", str(FIXTURE), *args])
     assert message in capsys.readouterr().err
 
 
-def test_bench_refuses_a_selection_with_no_crops(tmp_path, capsys):
+def test_bench_refuses_a_selection_with_no_crops(tmp_path, capsys, bench_script):
     """A category the split does not hold: a clear error, not a crash on an empty batch."""
     from lapose.model.checkpoint import write_random_checkpoint
 
@@ -101,6 +91,6 @@ def test_bench_refuses_a_selection_with_no_crops(tmp_path, capsys):
     absent = [c for k, c in enumerate(CATEGORIES) if k not in present]
     assert absent, "the fixture was expected to lack a category (it has no mug)"
     with pytest.raises(SystemExit):
-        _bench_nocs().main(["--ckpt", f"tiny={ckpt}", "--data", str(FIXTURE), "--split", "train",
+        bench_script("bench_nocs").main(["--ckpt", f"tiny={ckpt}", "--data", str(FIXTURE), "--split", "train",
                             "--categories", absent[0]])
     assert "no crops match --categories" in capsys.readouterr().err
