@@ -10,7 +10,7 @@ A checkpoint is a ``torch.save`` dict, loaded with ``weights_only=True``:
 * ``state_dict`` — every tensor of the network, including a frozen DINOv2 stream;
 * ``scale_net`` — optional ``{"config_json", "state_dict"}``;
 * ``depth_calibration_json`` — optional per-category factors on t/d (:mod:`.calibration`), applied at
-  inference; training (``--init``, ``--resume``) ignores them.
+  inference; a training run from it drops them unless told to keep them (``--keep-depth-calibration``).
 
 Files are written atomically (temp file in the same folder, then ``os.replace``).
 """
@@ -166,7 +166,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         raise ValueError(f"checkpoint {path} (preset {obj.get('preset')!r}) does not match the architecture "
                          f"its config describes: {problem}")
     model.load_state_dict(obj["state_dict"])
-    calibration = read_depth_calibration(path)
+    calibration = _calibration_of(obj, path)
     if calibration is not None:
         model.depth_scale, model.depth_edges = calibration.tensors()
     scale = _build_scale_net(obj["scale_net"], path) if obj.get("scale_net") else None
@@ -186,13 +186,16 @@ def _read_pose(path: str | os.PathLike) -> dict:
     return obj
 
 
-def read_depth_calibration(path: str | os.PathLike) -> DepthCalibration | None:
-    """The depth calibration stored in pose checkpoint ``path``, or ``None`` (no model is built)."""
-    obj = _read_pose(path)
+def _calibration_of(obj: dict, path: str | os.PathLike) -> DepthCalibration | None:
     if not obj.get("depth_calibration_json"):
         return None
     return DepthCalibration.from_dict(json.loads(obj["depth_calibration_json"]),
                                       f"{os.fspath(path)}: depth_calibration_json")
+
+
+def read_depth_calibration(path: str | os.PathLike) -> DepthCalibration | None:
+    """The depth calibration stored in pose checkpoint ``path``, or ``None`` (no model is built)."""
+    return _calibration_of(_read_pose(path), path)
 
 
 def checkpoint_config(path: str | os.PathLike) -> ModelConfig:
