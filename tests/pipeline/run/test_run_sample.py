@@ -1,12 +1,12 @@
 """The bundled sample with the bundled default model: poses agree with the sequence's ground truth.
 
-Tolerances come from the measured accuracy of the default model (stage 6, conv stream only) on this
-sample with its GT masks (docs/benchmarks.md, "Pose accuracy of the default model on the sample"):
-median rotation error 11.1°, translation error 7.9 cm, ‖t/d error‖ 0.35, relative scale error
-7.7 % and 30.2 % of objects within 10° and 0.2·d.  A random ``tiny`` model measured 82°, 22 cm, 0.74
-and 37 % on a generated sequence, so this test fails if the checkpoint were untrained.
-Skipped when the sample
-or the default model is not in the checkout.
+Tolerances come from the measured accuracy of the default model (stage 7, conv stream only,
+depth-calibrated) on this sample with its GT masks (docs/benchmarks.md, "Pose accuracy of the
+default model on the sample"): median rotation error 8.6°, translation error 8.8 cm, ‖t/d error‖
+0.12, relative scale error 7.8 % and 42.7 % of objects within 10° and 0.2·d.  A random ``tiny``
+model measured 82°, 22 cm, 0.74 and a 37 % scale error on a generated sequence, so this test fails
+if the checkpoint were untrained.  Skipped when the sample or the default model is not in the
+checkout.
 """
 import json
 from pathlib import Path
@@ -23,15 +23,15 @@ SAMPLE = Path(__file__).resolve().parents[3] / "examples" / "sample_sequence"
 DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
 
 #: Measured on the sample with the default model (see docs/benchmarks.md) plus a ~10-15 % margin
-#: (15 Dec 2026, stage 6: 11.1°, 7.9 cm, 0.35, 7.7 %; stage 5 measured 11.4°, 7.7 cm, 0.41, 7.7 %,
-#: stage 4 11.7°, 10.1 cm, 0.42, 7.8 %, stage 3 13.2°, 9.5 cm, 0.32, 7.7 %).
-MAX_MEDIAN_ROT_DEG = 12.2
-MAX_MEDIAN_T_CM = 9.0
-MAX_MEDIAN_T_NORM = 0.40
+#: (15 Dec 2026, stage 7 with its depth calibration: 8.6°, 8.8 cm, 0.12, 7.8 %; stage 6 measured 11.1°,
+#: 7.9 cm, 0.35, 7.7 %; stage 5 11.4°, 7.7 cm, 0.41, 7.7 %; stage 3 13.2°, 9.5 cm, 0.32, 7.7 %).
+MAX_MEDIAN_ROT_DEG = 9.6
+MAX_MEDIAN_T_CM = 10.0
+MAX_MEDIAN_T_NORM = 0.14
 MAX_MEDIAN_D_REL = 0.088
-#: Share of the 96 objects within 10° and 0.2·d (measured 30.2 %: 29 objects; stage 5: 25.0 %, stage 3:
-#: 7.3 %); at least 26.
-MIN_SHARE_10DEG_02D = 0.26
+#: Share of the 96 objects within 10° and 0.2·d (measured 42.7 %: 41 objects; stage 6: 30.2 %, stage 3:
+#: 7.3 %); at least 37.
+MIN_SHARE_10DEG_02D = 0.38
 
 
 @pytest.mark.slow
