@@ -97,8 +97,9 @@ def calibrate_checkpoint(ckpt: str | os.PathLike, eval_dir: str | os.PathLike, o
         raise IsADirectoryError(f"--out {out} is a folder; expected a checkpoint file path")
     summary_path = os.path.join(eval_dir, "eval_summary.json")
     results_path = os.path.join(eval_dir, "results.pkl")
-    if bins < 1 or min_instances < 1:
-        raise ValueError(f"--confidence-bins and --min-instances must be >= 1, got {bins} and {min_instances}")
+    for name, value in (("bins (--confidence-bins)", bins), ("min_instances (--min-instances)", min_instances)):
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
     for path in (summary_path, results_path):
         if not os.path.isfile(path):
             raise FileNotFoundError(f"--eval {eval_dir}: no {os.path.basename(path)}; expected the output folder of "

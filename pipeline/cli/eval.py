@@ -58,9 +58,6 @@ def run_calibrate(args) -> int:
 
     bins = CONFIDENCE_BINS if args.confidence_bins is None else args.confidence_bins
     min_instances = MIN_INSTANCES if args.min_instances is None else args.min_instances
-    for flag, value in (("--confidence-bins", bins), ("--min-instances", min_instances)):
-        if value < 1:
-            raise ValueError(f"{flag} must be >= 1, got {value}")
     calibration = calibrate_checkpoint(args.ckpt, args.eval_dir, args.out, bins, min_instances, args.overwrite)
     for (name, factors), n in zip(calibration.by_name().items(), calibration.instances):
         shown = " ".join(f"{f:.4f}" for f in factors)

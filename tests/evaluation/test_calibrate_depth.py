@@ -76,9 +76,9 @@ def test_bad_requests_are_refused_before_anything_is_written(tiny, tmp_path, cap
     assert existing.read_bytes() == b"keep me"
     refused(["--ckpt", ckpt, "--eval", str(tmp_path), "--out", str(tmp_path / "a.pt")], "no eval_summary.json")
     refused(["--ckpt", ckpt, "--eval", str(eval_dir), "--out", str(tmp_path / "a.pt"), "--min-instances", "0"],
-            "--min-instances must be >= 1")
+            "min_instances (--min-instances) must be >= 1, got 0")
     refused(["--ckpt", ckpt, "--eval", str(eval_dir), "--out", str(tmp_path / "a.pt"), "--confidence-bins", "0"],
-            "--confidence-bins must be >= 1")
+            "bins (--confidence-bins) must be >= 1, got 0")
     refused(["--ckpt", ckpt, "--eval", str(eval_dir), "--out", str(tmp_path / "a.pt")], "no category has 90")
 
     other = tmp_path / "other.pt"
