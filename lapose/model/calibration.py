@@ -3,7 +3,7 @@
 Why: the conv-PnP regresses δz without knowing the object's category, and on our generated data
 its depth carries a per-category bias even on the images it was trained on (stage 6, 200
 training images, median signed error along the viewing ray: bottle +0.27·d, mug +0.29·d,
-bowl/camera/can/laptop within ±0.07·d; models/README.md, "Depth calibration").  The bias also
+bowl/camera/can/laptop within ±0.07·d; models/README.md, "Stage 7").  The bias also
 depends on how sure the model is (bottles: largest for the least confident third, mugs: for the
 most confident), so a factor is fitted per category and per confidence bin: the median of
 ``z_gt / z_pred`` of the training crops in that bin.  Multiplying the whole t/d vector moves the

@@ -37,8 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     c = subparsers.add_parser(
         "calibrate-depth", help="fit the per-category depth calibration of a pose checkpoint on training images",
-        description="Fit one factor per category on t/d (the median of z_gt/z_pred; models/README.md, 'Depth "
-                    "calibration') from 'lapose eval --ckpt CKPT --split train' output, and write CKPT with the "
+        description="Fit one factor per category on t/d (the median of z_gt/z_pred; docs/training.md, "
+                    "'Depth calibration') from 'lapose eval --ckpt CKPT --split train' output, and write CKPT with the "
                     "factors to --out (the input checkpoint is never changed).")
     c.add_argument("--ckpt", required=True, help="the (uncalibrated) pose checkpoint that --eval evaluated")
     c.add_argument("--eval", required=True, dest="eval_dir",
