@@ -1,4 +1,5 @@
-"""``lapose run`` (image sequence → per-frame 9DoF poses), ``lapose train-detector`` and ``lapose eval-detector``."""
+"""``lapose run`` (image sequence → per-frame 9DoF poses), ``lapose train-detector``, ``lapose eval-detector``
+and ``lapose tune-detector``."""
 from __future__ import annotations
 
 import argparse
@@ -76,6 +77,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--limit", type=int, default=None, help="only the first N images")
     add_device_options(e)
     e.set_defaults(func=eval_detector_command)
+
+    u = subparsers.add_parser(
+        "tune-detector", help="choose a detector checkpoint's inference input size on its held-out split",
+        description="Score a detector checkpoint at each --sizes short side on the held-out split `lapose "
+                    "train-detector` made (same --val-fraction and --seed), time each, and write --out: a copy "
+                    "whose inference size is the one with the best mask AP50 (ties: the smaller) within --max-ms.")
+    u.add_argument("--ckpt", required=True, help="detector checkpoint to tune (only read)")
+    u.add_argument("--data", required=True, help="the run's training data folder (its held-out split is scored)")
+    u.add_argument("--out", required=True, help="file name of the tuned checkpoint")
+    u.add_argument("--sizes", default="256,320,384,448", help="candidate short sides in pixels (default %(default)s)")
+    u.add_argument("--val-fraction", type=float, default=0.05,
+                   help="held-out fraction of the train-detector run (default %(default)s)")
+    u.add_argument("--seed", type=int, default=0, help="seed of the train-detector run (default %(default)s)")
+    u.add_argument("--limit", type=int, default=None, help="only the first N held-out images")
+    u.add_argument("--max-ms", type=float, default=None,
+                   help="choose only among sizes taking at most this many ms per image here (default: no limit)")
+    u.add_argument("--timing-images", type=int, default=16, help="held-out images timed per size (default 16)")
+    u.add_argument("--timing-rounds", type=int, default=3, help="interleaved timing rounds (default 3)")
+    u.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    add_device_options(u)
+    u.set_defaults(func=tune_detector_command)
 
     a = subparsers.add_parser(
         "add-object", help="estimate and track an object the detector missed, from a box on one frame",
@@ -251,6 +273,18 @@ def eval_detector_command(args: argparse.Namespace) -> int:
     report = run_detector_eval(cfg)
     print(format_report(report))
     print(f"  wrote {os.path.join(args.out, 'detector_metrics.json')}")
+    return 0
+
+
+def tune_detector_command(args: argparse.Namespace) -> int:
+    from pipeline.detector.tune import InputSizeTuneConfig, format_tuning, parse_sizes, tune_input_size
+
+    _set_threads(args.threads)
+    cfg = InputSizeTuneConfig(ckpt=args.ckpt, data=args.data, out=args.out, sizes=parse_sizes(args.sizes),
+                              val_fraction=args.val_fraction, seed=args.seed, limit=args.limit, max_ms=args.max_ms,
+                              timing_images=args.timing_images, timing_rounds=args.timing_rounds,
+                              device=args.device, overwrite=args.overwrite)
+    print(format_tuning(tune_input_size(cfg)))
     return 0
 
 

@@ -91,7 +91,8 @@ class Detector:
         are scaled back up (:meth:`_full_size_mask`).
         """
         h, w = image.shape[:2]
-        scale = min(self.config.min_size / min(h, w), self.config.max_size / max(h, w))
+        short, long = self.config.inference_sizes()
+        scale = min(short / min(h, w), long / max(h, w))
         if scale >= 0.5:
             return image
         size = (max(1, round(w * 2 * scale)), max(1, round(h * 2 * scale)))

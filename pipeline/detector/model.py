@@ -11,6 +11,9 @@ from dataclasses import asdict, dataclass, field
 
 from lapose.categories import NUM_CATEGORIES
 
+#: Bounds of a detector input size (short side, pixels).
+MIN_INPUT_SIZE, MAX_INPUT_SIZE = 32, 2048
+
 
 @dataclass(frozen=True)
 class DetectorConfig:
@@ -19,7 +22,9 @@ class DetectorConfig:
     ``backbone``: 'mobilenet_v3_large' or 'mobilenet_v3_small'; ``fpn_channels``: FPN width;
     ``returned_stages``: how many of the last backbone stages feed the FPN (3 → strides 8, 16, 32);
     ``min_size``/``max_size``: images are resized so the short side is ``min_size`` pixels (long side
-    at most ``max_size``); ``box_head``: width of the two-layer box head; ``mask_layers``: widths of
+    at most ``max_size``) — the training size; ``inference_size``: the short side at inference
+    (None: ``min_size``), chosen by measurement with ``lapose tune-detector`` (the long-side cap
+    scales with it); ``box_head``: width of the two-layer box head; ``mask_layers``: widths of
     the mask head's conv layers; ``anchor_sizes``: anchor sizes in pixels per FPN level (after resizing).
     """
 
@@ -36,6 +41,19 @@ class DetectorConfig:
     #: RoIs sampled per training image for the box/mask heads (torchvision's 512 makes the mask head
     #: dominate the cost on a CPU; scenes here hold < 10 objects).
     box_batch_size_per_image: int = 128
+    inference_size: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.inference_size is not None and not (isinstance(self.inference_size, int)
+                                                    and MIN_INPUT_SIZE <= self.inference_size <= MAX_INPUT_SIZE):
+            raise ValueError(f"detector inference_size must be an integer in [{MIN_INPUT_SIZE}, {MAX_INPUT_SIZE}] "
+                             f"pixels or null, got {self.inference_size!r}")
+
+    def inference_sizes(self) -> tuple[int, int]:
+        """(short side, long-side cap) in pixels that frames are resized to at inference."""
+        if self.inference_size is None:
+            return self.min_size, self.max_size
+        return self.inference_size, round(self.max_size * self.inference_size / self.min_size)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -92,8 +110,9 @@ def build_maskrcnn(cfg: DetectorConfig | None = None):
     mask_pool = MultiScaleRoIAlign(names, output_size=14, sampling_ratio=2)
     box_head = TwoMLPHead(cfg.fpn_channels * 7 * 7, cfg.box_head)
     mask_head = MaskRCNNHeads(cfg.fpn_channels, list(cfg.mask_layers), 1)
+    short, long = cfg.inference_sizes()  # training sets its own sizes on the transform
     return MaskRCNN(
-        backbone, num_classes=None, min_size=cfg.min_size, max_size=cfg.max_size,
+        backbone, num_classes=None, min_size=short, max_size=long,
         rpn_anchor_generator=anchors, box_roi_pool=box_pool, mask_roi_pool=mask_pool,
         box_head=box_head, box_predictor=FastRCNNPredictor(cfg.box_head, cfg.num_classes),
         mask_head=mask_head, mask_predictor=MaskRCNNPredictor(cfg.mask_layers[-1], cfg.mask_layers[-1],

@@ -112,8 +112,12 @@ def _build_model(cfg: DetectorTrainConfig, device: str):
     if cfg.init is None:
         return build_maskrcnn(model_cfg).to(device), model_cfg
     model, init_cfg, _ = load_detector_checkpoint(cfg.init, device)
-    model.transform.min_size = (cfg.image_size,)
-    return model, DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size})
+    if init_cfg.inference_size is not None:
+        LOG.warning("the --init checkpoint's tuned inference size (%d px) is dropped: run `lapose tune-detector` "
+                    "on the new checkpoint", init_cfg.inference_size)
+    out_cfg = DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size, "inference_size": None})
+    model.transform.min_size, model.transform.max_size = (cfg.image_size,), out_cfg.max_size
+    return model, out_cfg
 
 
 def _training_state(model, opt, shuffle, dataset, epoch_done: int, step: int, seconds: float,
