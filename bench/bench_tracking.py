@@ -1,8 +1,8 @@
 """Tracks and per-frame detection of the default ``lapose run`` on the bundled sample (issue #11 target).
 
-    .venv/bin/python bench/bench_tracking.py [--sequence examples/sample_sequence] [--threads 1] [--json FILE]
+    .venv/bin/python bench/bench_tracking.py [--sequence examples/sample_sequence] [--detector CKPT] [--threads 1] [--json FILE]
 
-Runs the whole pipeline (bundled detector, bundled pose model, default options) on the
+Runs the whole pipeline (bundled or --detector detector, bundled pose model, default options) on the
 sample, then scores ``poses.jsonl`` against the sample's ground truth (``nocs/*_mask.png``):
 an object counts as detected in a frame when a written instance of the right category overlaps
 it by IoU >= 0.5 — scored twice, on boxes (the written ``bbox`` against the box of the
@@ -96,9 +96,12 @@ def score_run(out: Path, sequence: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sequence", default=str(REPO / "examples" / "sample_sequence"))
+    parser.add_argument("--detector", default=None, help="detector checkpoint (default: the bundled one)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
+    if args.detector is not None and not Path(args.detector).is_file():
+        parser.error(f"--detector {args.detector!r} does not exist")
 
     import torch
 
@@ -111,12 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     repaired = TrackerConfig()
     no_repair = replace(repaired, merge_iou=1.0, merge_containment=1.0, low_score=DEFAULT_MIN_SCORE,
                         min_track_frames=1)
-    results = {"sequence": str(sequence), "threads": args.threads}
+    results = {"sequence": str(sequence), "threads": args.threads, "detector": args.detector or "bundled"}
     with tempfile.TemporaryDirectory() as tmp:
         for name, tracker in (("repaired (default)", repaired), ("repairs off", no_repair)):
             out = Path(tmp) / name.split()[0]
-            cfg = RunConfig(input=str(sequence), out=str(out), min_score=DEFAULT_MIN_SCORE, tracker=tracker,
-                            overlays=False, progress="none")
+            cfg = RunConfig(input=str(sequence), out=str(out), detector=args.detector, min_score=DEFAULT_MIN_SCORE,
+                            tracker=tracker, overlays=False, progress="none")
             t0 = time.perf_counter()
             summary = run_pipeline(cfg)
             scored = score_run(out, sequence)

@@ -108,3 +108,9 @@ def test_tune_detector_command_and_refusals(tmp_path, capsys):
     rc = main(["tune-detector", *common, "--sizes", "64", "--out", str(tmp_path / "t.pt"), "--overwrite"])
     assert rc == 0 and json.dumps(load_detector_checkpoint(tmp_path / "t.pt")[2]["metrics"]["inference_size_tuning"]
                                   ["table"][0]["size"]) == "64"
+
+
+def test_bench_tracking_refuses_a_missing_detector(tmp_path, capsys, bench_script):
+    with pytest.raises(SystemExit) as stop:
+        bench_script("bench_tracking").main(["--detector", str(tmp_path / "nope.pt")])
+    assert stop.value.code == 2 and "does not exist" in capsys.readouterr().err
