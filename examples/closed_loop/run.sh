@@ -16,6 +16,7 @@
 #   COORD_WEIGHT  weight of the NOCS loss in the fine-tune (`lapose train --coord-weight`; the exported NOCS
 #               maps are the category proxy's, docs/closed_loop.md) [lapose train's default]
 #   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
+#   PRECISION   the fine-tune's `lapose train --precision` (auto, fp32, bf16) [auto]
 #   REPLAY      NOCS-layout training root mixed in (the original training data, e.g. /work/data/bench);
 #               empty: a small replay set is rendered by command + seed (REPLAY_IMAGES [64 / 8] images of the
 #               original training data's generator settings: seed 2024, plain look, 320x240; 0: no replay)
@@ -44,6 +45,7 @@ REPLAY_MIX=${REPLAY_MIX:-1}
 TRAIN_ONLY=${TRAIN_ONLY:-}
 LR=${LR:-}
 COORD_WEIGHT=${COORD_WEIGHT:-}
+PRECISION=${PRECISION:-auto}
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
   FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
@@ -57,6 +59,7 @@ else
   REPLAY_IMAGES=${REPLAY_IMAGES:-64}
 fi
 if [ ! -f "$BASE" ]; then echo "closed loop: error: base model $BASE not found" >&2; exit 2; fi
+case "$PRECISION" in auto|fp32|bf16) ;; *) echo "closed loop: error: PRECISION=$PRECISION is not one of auto, fp32, bf16" >&2; exit 2;; esac
 if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
 NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
 for var in LR COORD_WEIGHT; do
@@ -129,7 +132,7 @@ if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"
 log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
   "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
-  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --precision auto --keep-depth-calibration \
+  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --precision "$PRECISION" --keep-depth-calibration \
   --no-progress | tail -n 1 > "$OUT/train.json"
 
 # 5. Held-out footage again, with the fine-tuned model; score both.

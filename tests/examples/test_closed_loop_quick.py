@@ -72,3 +72,15 @@ def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and f"closed loop: error: {var}={value} is not a number" in proc.stderr, proc.stderr
     assert not out.exists() and not (tmp_path / "data").exists()
+
+
+def test_an_unknown_precision_is_refused_before_any_work(tmp_path):
+    base = tmp_path / "base.pt"
+    base.write_bytes(b"only checked for existence before the settings")
+    out = tmp_path / "loop"
+    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
+           "LOOP_DATA": str(tmp_path / "data"), "PRECISION": "fp16"}
+    proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "PRECISION=fp16 is not one of auto, fp32, bf16" in proc.stderr, proc.stderr
+    assert not out.exists() and not (tmp_path / "data").exists()
