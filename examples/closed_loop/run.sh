@@ -14,7 +14,7 @@
 #   BATCH       fine-tune batch size [16 / 8]
 #   LR          fine-tune peak learning rate [lapose train's default]
 #   COORD_WEIGHT  weight of the NOCS loss in the fine-tune (`lapose train --coord-weight`; the exported NOCS
-#               maps are the category proxy's, docs/closed_loop.md) [lapose train's default]
+#               maps are the category proxy's, docs/closed_loop.md) [lapose train's default: the base's own]
 #   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
 #   PRECISION   the fine-tune's `lapose train --precision` (auto, fp32, bf16) [auto]
 #   REPLAY      NOCS-layout training root mixed in (the original training data, e.g. /work/data/bench);

@@ -198,6 +198,11 @@ def read_depth_calibration(path: str | os.PathLike) -> DepthCalibration | None:
     return _calibration_of(_read_pose(path), path)
 
 
+def read_checkpoint_extra(path: str | os.PathLike) -> dict:
+    """The ``extra`` provenance stored in pose checkpoint ``path`` (e.g. ``train_config``); no model is built."""
+    return json.loads(_read_pose(path).get("extra_json") or "{}")
+
+
 def checkpoint_config(path: str | os.PathLike) -> ModelConfig:
     """The :class:`ModelConfig` stored in pose checkpoint ``path`` (no model is built)."""
     return ModelConfig.from_dict(json.loads(_read_pose(path)["config_json"]))

@@ -39,8 +39,8 @@ from lapose.device import resolve_device
 from lapose.formats.atomic import atomic_write, atomic_write_json
 from lapose.losses import LossWeights, PoseTargets, lapose_loss
 from lapose.model.calibration import DepthCalibration
-from lapose.model.checkpoint import (checkpoint_config, load_into, load_scale_checkpoint, read_depth_calibration,
-                                     save_checkpoint, save_scale_checkpoint)
+from lapose.model.checkpoint import (checkpoint_config, load_into, load_scale_checkpoint, read_checkpoint_extra,
+                                     read_depth_calibration, save_checkpoint, save_scale_checkpoint)
 from lapose.model.config import SIZE_HEAD_FEATURES, ScaleNetConfig, ablation_config, preset
 from lapose.model.network import build_model
 from lapose.model.precision import forward_context, outputs_to_fp32, resolve_precision
@@ -119,11 +119,13 @@ class TrainConfig:
     time_budget_s: float | None = None
     progress: bool = True
     optim: OptimConfig = field(default_factory=OptimConfig)
-    #: Weights of the loss terms (the paper's by default: λ_3D = 0.1 on each NOCS term).
-    loss: LossWeights = field(default_factory=LossWeights)
+    #: Weights of the loss terms.  None: with ``init``, the weights ``init`` was trained with (its
+    #: recorded ``train_config``; a fine-tune continues the objective the model learnt), else the
+    #: paper's (λ_3D = 0.1 on each NOCS term).  Resolved by :func:`with_loss_weights`.
+    loss: LossWeights | None = None
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.loss.coord) and self.loss.coord >= 0):
+        if self.loss is not None and not (math.isfinite(self.loss.coord) and self.loss.coord >= 0):
             raise ValueError(f"loss.coord (--coord-weight) must be a finite number >= 0, got {self.loss.coord!r}")
         if self.init_partial and not self.init:
             raise ValueError("init_partial (--init-partial) needs init (--init): a checkpoint to load from")
@@ -537,8 +539,28 @@ def carried_depth_calibration(config: TrainConfig) -> DepthCalibration | None:
     return calibration
 
 
+def with_loss_weights(config: TrainConfig) -> TrainConfig:
+    """``config`` with ``loss`` filled in when it is None: the loss weights ``init`` was trained with (its
+    recorded ``train_config``), else the paper's defaults.  A fine-tune under other weights than the
+    base's drifts away from what the base learnt (docs/closed_loop.md)."""
+    if config.loss is not None:
+        return config
+    recorded = None
+    if config.init:
+        recorded = (read_checkpoint_extra(config.init).get("train_config") or {}).get("loss")
+    if isinstance(recorded, dict):
+        known = {k: v for k, v in recorded.items() if k in LossWeights.__dataclass_fields__}
+        weights = LossWeights(**known)
+        logger.info("loss weights of %s's own training (NOCS weight %g); --coord-weight overrides them",
+                    config.init, weights.coord)
+    else:
+        weights = LossWeights()
+    return dataclasses.replace(config, loss=weights)
+
+
 def train(config: TrainConfig) -> TrainResult:
     """Train the pose network; writes ``OUT/model.pt`` (see the module docstring)."""
+    config = with_loss_weights(config)
     model = build_training_model(config)
     calibration = carried_depth_calibration(config)
     sample = SampleConfig.for_model(model.config, train=config.dzi, augment=config.augment)

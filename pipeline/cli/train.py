@@ -78,8 +78,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "grad clip 5); writes OUT/model.pt.")
     p.add_argument("--preset", default="small", help="model preset: paper, small or tiny (default small)")
     p.add_argument("--ablation", default=None, help="paper ablation row A-G on top of the preset")
-    p.add_argument("--coord-weight", type=float, default=0.1, metavar="W",
-                   help="weight of each stream's NOCS uncertainty loss in the total (the paper's λ_3D, default 0.1)")
+    p.add_argument("--coord-weight", type=float, default=None, metavar="W",
+                   help="weight of each stream's NOCS uncertainty loss in the total (the paper's λ_3D; default: with "
+                        "--init, the weight that checkpoint was trained with, else the paper's 0.1)")
     p.add_argument("--init", default=None,
                    help="start from this pose checkpoint (fine-tuning; its architecture is kept when its preset "
                         "is --preset)")
@@ -129,7 +130,7 @@ def _config(args):
                        dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
                        augment=not args.no_augment, dzi=not args.no_dzi, refresh_sources=args.refresh_sources, max_steps=args.max_steps,
                        precision=args.precision, progress=not args.no_progress, optim=OptimConfig(lr=args.lr, warmup_steps=args.warmup_steps),
-                       loss=LossWeights(coord=getattr(args, "coord_weight", 0.1)),
+                       loss=None if getattr(args, "coord_weight", None) is None else LossWeights(coord=args.coord_weight),
                        time_budget_s=None if args.time_budget_min is None else 60.0 * args.time_budget_min,
                        init_partial=getattr(args, "init_partial", False), size_head=getattr(args, "size_head", None),
                        keep_depth_calibration=getattr(args, "keep_depth_calibration", False),

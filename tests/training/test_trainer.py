@@ -236,3 +236,24 @@ def test_a_calibrated_init_is_dropped_unless_kept(tmp_path, caplog):
     assert load_checkpoint(kept.final).depth_calibration == cal
     with pytest.raises(ValueError, match="needs init"):
         _config(tmp_path / "x", keep_depth_calibration=True)
+
+
+def test_a_fine_tune_keeps_the_loss_weights_its_init_was_trained_with(tmp_path):
+    """loss=None: the init's recorded weights (a fine-tune continues the base's objective); given: those;
+    no init, or an init that recorded none: the paper's 0.1."""
+    from lapose.losses import LossWeights
+    from lapose.model.checkpoint import read_checkpoint_extra, save_checkpoint
+
+    base = train(_config(tmp_path / "base", epochs=1, loss=LossWeights(coord=1.0)))
+    assert read_checkpoint_extra(base.final)["train_config"]["loss"]["coord"] == 1.0
+
+    def recorded(run):
+        return json.loads((Path(run.out) / "train_config.json").read_text())["loss"]["coord"]
+
+    assert recorded(train(_config(tmp_path / "inherit", epochs=1, init=base.final))) == 1.0
+    assert recorded(train(_config(tmp_path / "override", epochs=1, init=base.final,
+                                  loss=LossWeights(coord=0.3)))) == 0.3
+    assert recorded(train(_config(tmp_path / "scratch", epochs=1))) == 0.1
+    bare = tmp_path / "bare.pt"
+    save_checkpoint(bare, load_checkpoint(base.final).model)  # no provenance recorded
+    assert recorded(train(_config(tmp_path / "bare", epochs=1, init=str(bare)))) == 0.1
