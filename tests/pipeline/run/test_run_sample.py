@@ -22,16 +22,16 @@ from pipeline.run.models import DEFAULT_POSE_CHECKPOINTS
 SAMPLE = Path(__file__).resolve().parents[3] / "examples" / "sample_sequence"
 DEFAULT = next((p for p in DEFAULT_POSE_CHECKPOINTS if p.is_file()), None)
 
-#: Measured on the sample with the default model (see docs/benchmarks.md) plus a ~10-15 % margin
-#: (15 Dec 2026, stage 7 with its depth calibration: 8.6°, 8.8 cm, 0.12, 7.8 %; stage 6 measured 11.1°,
-#: 7.9 cm, 0.35, 7.7 %; stage 5 11.4°, 7.7 cm, 0.41, 7.7 %; stage 3 13.2°, 9.5 cm, 0.32, 7.7 %).
-MAX_MEDIAN_ROT_DEG = 9.6
-MAX_MEDIAN_T_CM = 10.0
-MAX_MEDIAN_T_NORM = 0.14
+#: Measured on the sample with the default model (see docs/benchmarks.md) plus a ~10-20 % margin
+#: (15 Dec 2026, stage 8 with its depth calibration: 5.0°, 8.1 cm, 0.10, 7.8 %; stage 7 + calibration
+#: 8.6°, 8.8 cm, 0.12, 7.8 %; stage 6 11.1°, 7.9 cm, 0.35, 7.7 %; stage 3 13.2°, 9.5 cm, 0.32, 7.7 %).
+MAX_MEDIAN_ROT_DEG = 6.0
+MAX_MEDIAN_T_CM = 9.2
+MAX_MEDIAN_T_NORM = 0.12
 MAX_MEDIAN_D_REL = 0.088
-#: Share of the 96 objects within 10° and 0.2·d (measured 42.7 %: 41 objects; stage 6: 30.2 %, stage 3:
-#: 7.3 %); at least 37.
-MIN_SHARE_10DEG_02D = 0.38
+#: Share of the 96 objects within 10° and 0.2·d (measured 59.4 %: 57 objects; stage 7: 42.7 %, stage 6:
+#: 30.2 %, stage 3: 7.3 %); at least 52.
+MIN_SHARE_10DEG_02D = 0.54
 
 
 @pytest.mark.slow
