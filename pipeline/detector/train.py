@@ -107,7 +107,7 @@ def _check_config(cfg: DetectorTrainConfig) -> dict | None:
 
 def _build_model(cfg: DetectorTrainConfig, device: str):
     """(model, its DetectorConfig): a fresh Mask R-CNN, or the ``init`` checkpoint's (its architecture wins)."""
-    model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size,
+    model_cfg = DetectorConfig(**{**asdict(cfg.model), "min_size": cfg.image_size, "inference_size": None,
                                   "max_size": max(cfg.model.max_size, 2 * cfg.image_size)})
     if cfg.init is None:
         return build_maskrcnn(model_cfg).to(device), model_cfg
