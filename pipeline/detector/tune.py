@@ -130,11 +130,10 @@ def tune_input_size(cfg: InputSizeTuneConfig) -> dict:
     timing = [load_targets(p)[0] for p in prefixes[:cfg.timing_images]]
     use(cfg.sizes[0]).detect(timing[:1])  # warm-up outside the timing
     per_round: dict[int, list[float]] = {s: [] for s in cfg.sizes}
-    with torch.no_grad():
-        for r in range(cfg.timing_rounds):  # rotate the order so drifting load hits every size alike
-            order = list(cfg.sizes[r % len(cfg.sizes):]) + list(cfg.sizes[:r % len(cfg.sizes)])
-            for size in order:
-                per_round[size].append(_timed_ms(use(size), timing))
+    for r in range(cfg.timing_rounds):  # rotate the order so drifting load hits every size alike
+        order = list(cfg.sizes[r % len(cfg.sizes):]) + list(cfg.sizes[:r % len(cfg.sizes)])
+        for size in order:
+            per_round[size].append(_timed_ms(use(size), timing))
     table = [{**rows[s], "ms_per_image": float(np.median(per_round[s])), "ms_rounds": per_round[s]}
              for s in cfg.sizes]
     chosen = choose_size(table, cfg.max_ms)
