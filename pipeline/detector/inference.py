@@ -56,6 +56,35 @@ def load_detector_checkpoint(path: str | os.PathLike, device: str = DEFAULT_DEVI
     return model.to(resolve_device(device)).eval(), config, obj
 
 
+def fold_batchnorm(module) -> int:
+    """Fold every eval-mode ``BatchNorm2d`` that follows a ``Conv2d`` in a ``Sequential`` into that conv.
+
+    For inference only (the folded module cannot train its norms any more): the outputs are the
+    same up to float rounding, and MobileNetV3's ~46 norm layers stop costing a pass each
+    (docs/benchmarks.md, "Detector speed").  Returns how many were folded.
+    """
+    import torch
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    folded = 0
+    for seq in [m for m in module.modules() if isinstance(m, torch.nn.Sequential)]:
+        names = list(seq._modules)
+        for conv_name, norm_name in zip(names, names[1:]):
+            conv, norm = seq._modules[conv_name], seq._modules[norm_name]
+            if isinstance(conv, torch.nn.Conv2d) and type(norm) is torch.nn.BatchNorm2d and not norm.training:
+                seq._modules[conv_name] = fuse_conv_bn_eval(conv, norm)
+                seq._modules[norm_name] = torch.nn.Identity()
+                folded += 1
+    return folded
+
+
+def load_inference_model(path: str | os.PathLike, device: str = DEFAULT_DEVICE):
+    """``load_detector_checkpoint`` with the backbone's batch norms folded (:func:`fold_batchnorm`)."""
+    model, config, obj = load_detector_checkpoint(path, device)
+    fold_batchnorm(model.backbone)
+    return model, config, obj
+
+
 @dataclass
 class Detector:
     """Batched Mask R-CNN inference.
@@ -78,7 +107,7 @@ class Detector:
         if not os.path.isfile(path):
             raise FileNotFoundError(f"detector checkpoint {os.fspath(path)!r} does not exist")
         device = str(resolve_device(device))
-        model, config, _ = load_detector_checkpoint(path, device)
+        model, config, _ = load_inference_model(path, device)
         return cls(model, config, device, **kwargs)
 
     def _working_image(self, image: np.ndarray) -> np.ndarray:

@@ -13,6 +13,8 @@ from lapose.categories import NUM_CATEGORIES
 
 #: Bounds of a detector input size (short side, pixels).
 MIN_INPUT_SIZE, MAX_INPUT_SIZE = 32, 2048
+#: Upper bound of ``DetectorConfig.test_proposals`` (the RPN keeps at most this many before its NMS).
+MAX_TEST_PROPOSALS = 500
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,9 @@ class DetectorConfig:
     at most ``max_size``) — the training size; ``inference_size``: the short side at inference
     (None: ``min_size``), chosen by measurement with ``lapose tune-detector`` (the long-side cap
     scales with it); ``box_head``: width of the two-layer box head; ``mask_layers``: widths of
-    the mask head's conv layers; ``anchor_sizes``: anchor sizes in pixels per FPN level (after resizing).
+    the mask head's conv layers; ``anchor_sizes``: anchor sizes in pixels per FPN level (after resizing);
+    ``test_proposals``: region proposals kept after the RPN's NMS at inference, per image (the box and
+    mask heads run on each; scenes here hold < 10 objects, docs/benchmarks.md "Detector speed").
     """
 
     backbone: str = "mobilenet_v3_large"
@@ -42,8 +46,12 @@ class DetectorConfig:
     #: dominate the cost on a CPU; scenes here hold < 10 objects).
     box_batch_size_per_image: int = 128
     inference_size: int | None = None
+    test_proposals: int = 300
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.test_proposals, int) and 1 <= self.test_proposals <= MAX_TEST_PROPOSALS):
+            raise ValueError(f"detector test_proposals must be an integer in [1, {MAX_TEST_PROPOSALS}], "
+                             f"got {self.test_proposals!r}")
         if self.inference_size is not None and not (isinstance(self.inference_size, int)
                                                     and MIN_INPUT_SIZE <= self.inference_size <= MAX_INPUT_SIZE):
             raise ValueError(f"detector inference_size must be an integer in [{MIN_INPUT_SIZE}, {MAX_INPUT_SIZE}] "
@@ -119,4 +127,4 @@ def build_maskrcnn(cfg: DetectorConfig | None = None):
                                                               cfg.num_classes),
         box_detections_per_img=cfg.box_detections_per_img, box_batch_size_per_image=cfg.box_batch_size_per_image,
         rpn_pre_nms_top_n_train=1000, rpn_post_nms_top_n_train=500,
-        rpn_pre_nms_top_n_test=500, rpn_post_nms_top_n_test=300)
+        rpn_pre_nms_top_n_test=MAX_TEST_PROPOSALS, rpn_post_nms_top_n_test=cfg.test_proposals)

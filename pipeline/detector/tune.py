@@ -23,7 +23,7 @@ from lapose.formats.atomic import atomic_write_bytes
 
 from .data import load_targets
 from .evaluate import DEFAULT_MIN_SCORE, evaluate_detector, select_prefixes
-from .inference import Detector, load_detector_checkpoint
+from .inference import Detector, load_inference_model
 from .model import MAX_INPUT_SIZE, MIN_INPUT_SIZE
 
 
@@ -110,7 +110,7 @@ def tune_input_size(cfg: InputSizeTuneConfig) -> dict:
     _check(cfg)
     prefixes = select_prefixes(cfg.data, cfg.val_fraction, cfg.seed, cfg.limit)
     try:
-        model, config, obj = load_detector_checkpoint(cfg.ckpt, cfg.device)
+        model, config, obj = load_inference_model(cfg.ckpt, cfg.device)
     except ValueError as exc:
         raise ValueError(f"cannot use detector checkpoint {cfg.ckpt!r}: {exc}") from exc
     device = str(resolve_device(cfg.device))

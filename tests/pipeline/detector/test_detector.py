@@ -155,3 +155,70 @@ def test_lapose_run_with_detector(tmp_path, tiny_checkpoint, capsys):
                tiny_checkpoint, "--detector", str(tmp_path / "d.pt"), "--min-score", "0", "--progress", "none"])
     assert rc == 0 and "3/3 frames done" in capsys.readouterr().out
     assert len((tmp_path / "out" / "poses.jsonl").read_text().splitlines()) == len(prefixes)
+
+
+def _randomise_norms(model, seed=0):
+    """Non-trivial BatchNorm statistics and affine terms, so a wrong fold shows in the outputs."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            n = m.num_features
+            m.running_mean.copy_(torch.randn(n, generator=g) * 0.2)
+            m.running_var.copy_(torch.rand(n, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(n, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(n, generator=g) * 0.1)
+    return model
+
+
+def test_fold_batchnorm_keeps_outputs_and_skips_training_norms():
+    import copy
+
+    import torch
+
+    from pipeline.detector.inference import fold_batchnorm
+
+    model = _randomise_norms(build_maskrcnn(SMALL)).eval()
+    folded = copy.deepcopy(model)
+    n = fold_batchnorm(folded.backbone)
+    assert n > 10 and not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.backbone.modules())
+    x = torch.rand(1, 3, 64, 96, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        a, b = model.backbone(x), folded.backbone(x)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-4, rtol=1e-4), k
+    training = build_maskrcnn(SMALL).train()
+    assert fold_batchnorm(training.backbone) == 0   # a training model is left alone
+
+
+def test_detector_from_checkpoint_is_folded_and_agrees(tmp_path):
+    import torch
+
+    model = _randomise_norms(build_maskrcnn(SMALL)).eval()
+    save_detector_checkpoint(tmp_path / "d.pt", model, SMALL, half=False)
+    det = Detector.from_checkpoint(tmp_path / "d.pt")
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in det.model.backbone.modules())
+    unfolded, cfg, _ = load_detector_checkpoint(tmp_path / "d.pt")
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in unfolded.backbone.modules())
+    image = np.random.default_rng(2).integers(0, 255, (64, 80, 3), dtype=np.uint8)
+    for m in (unfolded, det.model):
+        m.roi_heads.score_thresh = 0.0   # an untrained model's scores are low: keep every candidate
+    with torch.no_grad():
+        x = [torch.as_tensor(image).permute(2, 0, 1).float() / 255.0]
+        a, b = unfolded(x)[0], det.model(x)[0]
+    assert len(a["scores"]) > 0 and len(a["scores"]) == len(b["scores"])
+    assert torch.allclose(a["scores"], b["scores"], atol=1e-4) and torch.allclose(a["boxes"], b["boxes"], atol=1e-2)
+
+
+def test_test_proposals_config():
+    cfg = DetectorConfig.from_dict({**SMALL.to_dict(), "test_proposals": 100})
+    model = build_maskrcnn(cfg)
+    assert model.rpn._post_nms_top_n["testing"] == 100 and model.rpn._post_nms_top_n["training"] == 500
+    legacy = SMALL.to_dict()
+    legacy.pop("test_proposals")   # checkpoints written before the field existed
+    assert DetectorConfig.from_dict(legacy).test_proposals == DetectorConfig().test_proposals
+    for bad in (0, 501, 2.5, "100", None):
+        with pytest.raises(ValueError, match="test_proposals must be an integer in \\[1, 500\\]"):
+            DetectorConfig(test_proposals=bad)
