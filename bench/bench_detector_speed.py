@@ -1,0 +1,96 @@
+"""Detector speed against accuracy: batch-norm folding and the number of RPN proposals, side by side.
+
+    .venv/bin/python bench/bench_detector_speed.py --ckpt models/detector_default.pt \
+        --data /work/data/bench/test --limit 500 --proposals 300,100,50 --threads 2 --rounds 7
+
+Variants of one checkpoint: ``unfolded`` (the model as trained, ``DetectorConfig.test_proposals``
+as stored) and ``folded/P`` for each ``--proposals`` P (the backbone's batch norms folded into
+its convs, :func:`pipeline.detector.inference.fold_batchnorm`, and P proposals kept after the
+RPN's NMS).  Each is scored (COCO box/mask AP50, pycocotools as ``lapose eval-detector``) on the
+first ``--limit`` images of ``--data``, then timed on the 640×480 frames of ``--sequence``: one
+warm-up pass, then ``--rounds`` rounds, each running every variant once in a rotated order, so a
+drifting load on a shared machine hits every variant alike.  Prints one JSON object: per
+variant AP50s, median and per-round ms per frame, and the load average around the timing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--ckpt", default=str(REPO / "models" / "detector_default.pt"))
+    parser.add_argument("--data", required=True, help="a generated split (e.g. DATA/test) to score AP50 on")
+    parser.add_argument("--limit", type=int, default=500, help="images of --data scored per variant")
+    parser.add_argument("--sequence", default=str(REPO / "examples" / "sample_sequence"),
+                        help="frames timed (its frames/ folder)")
+    parser.add_argument("--proposals", default="300,100,50", help="comma-separated test_proposals of the folded variants")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=7)
+    args = parser.parse_args(argv)
+    try:
+        proposals = [int(p) for p in args.proposals.split(",")]
+    except ValueError:
+        parser.error(f"--proposals: expected comma-separated integers, got {args.proposals!r}")
+
+    import torch
+
+    from pipeline.detector import Detector, build_maskrcnn, load_detector_checkpoint
+    from pipeline.detector.evaluate import evaluate_detector, select_prefixes
+    from pipeline.detector.inference import fold_batchnorm
+    from pipeline.run.inputs import FrameReader, list_frames
+
+    torch.set_num_threads(args.threads)
+    trained, config, _ = load_detector_checkpoint(args.ckpt)
+    variants: dict[str, Detector] = {f"unfolded/{config.test_proposals}": Detector(trained, config)}
+    for p in proposals:
+        cfg = replace(config, test_proposals=p)
+        model = build_maskrcnn(cfg).eval()
+        model.load_state_dict(trained.state_dict())
+        fold_batchnorm(model.backbone)
+        variants[f"folded/{p}"] = Detector(model, cfg)
+
+    prefixes = select_prefixes(args.data, None, 0, args.limit)
+    report: dict = {"checkpoint": os.path.abspath(args.ckpt), "data": os.path.abspath(args.data),
+                    "images": len(prefixes), "threads": torch.get_num_threads(), "variants": {}}
+    for name, det in variants.items():
+        m = evaluate_detector(det, prefixes)
+        report["variants"][name] = {"box_AP50": m["box"]["AP50"], "mask_AP50": m["mask"]["AP50"],
+                                    "box_AP": m["box"]["AP"], "mask_AP": m["mask"]["AP"]}
+        print(f"{name}: box AP50 {m['box']['AP50']:.4f} mask AP50 {m['mask']['AP50']:.4f}", file=sys.stderr, flush=True)
+
+    reader = FrameReader()
+    frames = [reader.read(ref) for ref in list_frames(args.sequence)]
+    names = list(variants)
+    for name in names:
+        variants[name].detect(frames[:2])   # warm-up
+    per_round: dict[str, list[float]] = {n: [] for n in names}
+    load_before = os.getloadavg()
+    for r in range(args.rounds):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            start = time.perf_counter()
+            variants[name].detect(frames)
+            per_round[name].append(1000.0 * (time.perf_counter() - start) / len(frames))
+    report["timing"] = {"frames": len(frames), "frame_size": list(frames[0].shape[:2]), "rounds": args.rounds,
+                        "load_before": [round(v, 2) for v in load_before],
+                        "load_after": [round(v, 2) for v in os.getloadavg()]}
+    for name in names:
+        report["variants"][name].update(ms_per_frame=round(float(np.median(per_round[name])), 1),
+                                        ms_rounds=[round(v, 1) for v in per_round[name]])
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
