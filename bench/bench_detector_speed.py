@@ -11,6 +11,8 @@ first ``--limit`` images of ``--data``, then timed on the 640×480 frames of ``-
 warm-up pass, then ``--rounds`` rounds, each running every variant once in a rotated order, so a
 drifting load on a shared machine hits every variant alike.  Prints one JSON object: per
 variant AP50s, median and per-round ms per frame, and the load average around the timing.
+``--limit 0`` skips the scoring and ``--rounds 0`` the timing (time on an idle machine, score
+whenever).
 """
 from __future__ import annotations
 
@@ -31,18 +33,22 @@ sys.path.insert(0, str(REPO))
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--ckpt", default=str(REPO / "models" / "detector_default.pt"))
-    parser.add_argument("--data", required=True, help="a generated split (e.g. DATA/test) to score AP50 on")
-    parser.add_argument("--limit", type=int, default=500, help="images of --data scored per variant")
+    parser.add_argument("--data", default=None, help="a generated split (e.g. DATA/test) to score AP50 on")
+    parser.add_argument("--limit", type=int, default=500, help="images of --data scored per variant (0: no scoring)")
     parser.add_argument("--sequence", default=str(REPO / "examples" / "sample_sequence"),
                         help="frames timed (its frames/ folder)")
     parser.add_argument("--proposals", default="300,100,50", help="comma-separated test_proposals of the folded variants")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--rounds", type=int, default=7, help="timing rounds (0: no timing)")
     args = parser.parse_args(argv)
     try:
         proposals = [int(p) for p in args.proposals.split(",")]
     except ValueError:
         parser.error(f"--proposals: expected comma-separated integers, got {args.proposals!r}")
+    if args.limit < 0 or args.rounds < 0:
+        parser.error("--limit and --rounds must be >= 0")
+    if args.limit and not args.data:
+        parser.error("--data is needed to score (or pass --limit 0)")
 
     import torch
 
@@ -61,19 +67,22 @@ def main(argv: list[str] | None = None) -> int:
         fold_batchnorm(model.backbone)
         variants[f"folded/{p}"] = Detector(model, cfg)
 
-    prefixes = select_prefixes(args.data, None, 0, args.limit)
-    report: dict = {"checkpoint": os.path.abspath(args.ckpt), "data": os.path.abspath(args.data),
-                    "images": len(prefixes), "threads": torch.get_num_threads(), "variants": {}}
+    prefixes = select_prefixes(args.data, None, 0, args.limit) if args.limit else []
+    report: dict = {"checkpoint": os.path.abspath(args.ckpt), "data": args.data and os.path.abspath(args.data),
+                    "images": len(prefixes), "threads": torch.get_num_threads(),
+                    "variants": {name: {} for name in variants}}
     for name, det in variants.items():
+        if not prefixes:
+            break
         m = evaluate_detector(det, prefixes)
-        report["variants"][name] = {"box_AP50": m["box"]["AP50"], "mask_AP50": m["mask"]["AP50"],
-                                    "box_AP": m["box"]["AP"], "mask_AP": m["mask"]["AP"]}
+        report["variants"][name].update({"box_AP50": m["box"]["AP50"], "mask_AP50": m["mask"]["AP50"],
+                                    "box_AP": m["box"]["AP"], "mask_AP": m["mask"]["AP"]})
         print(f"{name}: box AP50 {m['box']['AP50']:.4f} mask AP50 {m['mask']['AP50']:.4f}", file=sys.stderr, flush=True)
 
     reader = FrameReader()
-    frames = [reader.read(ref) for ref in list_frames(args.sequence)]
+    frames = [reader.read(ref) for ref in list_frames(args.sequence)] if args.rounds else []
     names = list(variants)
-    for name in names:
+    for name in names if frames else []:
         variants[name].detect(frames[:2])   # warm-up
     per_round: dict[str, list[float]] = {n: [] for n in names}
     load_before = os.getloadavg()
@@ -82,10 +91,11 @@ def main(argv: list[str] | None = None) -> int:
             start = time.perf_counter()
             variants[name].detect(frames)
             per_round[name].append(1000.0 * (time.perf_counter() - start) / len(frames))
-    report["timing"] = {"frames": len(frames), "frame_size": list(frames[0].shape[:2]), "rounds": args.rounds,
+    report["timing"] = {"frames": len(frames), "frame_size": list(frames[0].shape[:2]) if frames else None,
+                        "rounds": args.rounds,
                         "load_before": [round(v, 2) for v in load_before],
                         "load_after": [round(v, 2) for v in os.getloadavg()]}
-    for name in names:
+    for name in names if frames else []:
         report["variants"][name].update(ms_per_frame=round(float(np.median(per_round[name])), 1),
                                         ms_rounds=[round(v, 1) for v in per_round[name]])
     print(json.dumps(report, indent=1))
