@@ -79,14 +79,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.set_defaults(func=eval_detector_command)
 
     u = subparsers.add_parser(
-        "tune-detector", help="choose a detector checkpoint's inference input size on its held-out split",
+        "tune-detector", help="choose a detector checkpoint's inference size (and proposals) on its held-out split",
         description="Score a detector checkpoint at each --sizes short side on the held-out split `lapose "
                     "train-detector` made (same --val-fraction and --seed), time each, and write --out: a copy "
-                    "whose inference size is the one with the best mask AP50 (ties: the smaller) within --max-ms.")
+                    "whose inference size is the one with the best mask AP50 (ties: the smaller) within --max-ms; with "
+                    "--proposals, every size is also tried with each number of RPN proposals.")
     u.add_argument("--ckpt", required=True, help="detector checkpoint to tune (only read)")
     u.add_argument("--data", required=True, help="the run's training data folder (its held-out split is scored)")
     u.add_argument("--out", required=True, help="file name of the tuned checkpoint")
     u.add_argument("--sizes", default="256,320,384,448", help="candidate short sides in pixels (default %(default)s)")
+    u.add_argument("--proposals", default=None,
+                   help="candidate numbers of RPN proposals at inference, e.g. 300,100 (default: the checkpoint's)")
     u.add_argument("--val-fraction", type=float, default=0.05,
                    help="held-out fraction of the train-detector run (default %(default)s)")
     u.add_argument("--seed", type=int, default=0, help="seed of the train-detector run (default %(default)s)")
@@ -277,10 +280,13 @@ def eval_detector_command(args: argparse.Namespace) -> int:
 
 
 def tune_detector_command(args: argparse.Namespace) -> int:
-    from pipeline.detector.tune import InputSizeTuneConfig, format_tuning, parse_sizes, tune_input_size
+    from pipeline.detector.tune import (InputSizeTuneConfig, format_tuning, parse_proposals, parse_sizes,
+                                        tune_input_size)
 
     _set_threads(args.threads)
+    proposals = None if args.proposals is None else parse_proposals(args.proposals)
     cfg = InputSizeTuneConfig(ckpt=args.ckpt, data=args.data, out=args.out, sizes=parse_sizes(args.sizes),
+                              proposals=proposals,
                               val_fraction=args.val_fraction, seed=args.seed, limit=args.limit, max_ms=args.max_ms,
                               timing_images=args.timing_images, timing_rounds=args.timing_rounds,
                               device=args.device, overwrite=args.overwrite)

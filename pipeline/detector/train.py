@@ -112,10 +112,12 @@ def _build_model(cfg: DetectorTrainConfig, device: str):
     if cfg.init is None:
         return build_maskrcnn(model_cfg).to(device), model_cfg
     model, init_cfg, _ = load_detector_checkpoint(cfg.init, device)
-    if init_cfg.inference_size is not None:
-        LOG.warning("the --init checkpoint's tuned inference size (%d px) is dropped: run `lapose tune-detector` "
-                    "on the new checkpoint", init_cfg.inference_size)
-    out_cfg = DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size, "inference_size": None})
+    default_proposals = DetectorConfig.test_proposals
+    if init_cfg.inference_size is not None or init_cfg.test_proposals != default_proposals:
+        LOG.warning("the --init checkpoint's tuned inference size (%s px, %d proposals) is dropped: run `lapose "
+                    "tune-detector` on the new checkpoint", init_cfg.inference_size, init_cfg.test_proposals)
+    out_cfg = DetectorConfig(**{**asdict(init_cfg), "min_size": cfg.image_size, "inference_size": None,
+                                "test_proposals": default_proposals})
     model.transform.min_size, model.transform.max_size = (cfg.image_size,), out_cfg.max_size
     return model, out_cfg
 

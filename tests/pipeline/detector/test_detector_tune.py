@@ -6,7 +6,7 @@ import torch
 
 from pipeline.detector import Detector, DetectorConfig, build_maskrcnn
 from pipeline.detector.inference import load_detector_checkpoint, save_detector_checkpoint
-from pipeline.detector.tune import InputSizeTuneConfig, choose_size, parse_sizes, tune_input_size
+from pipeline.detector.tune import InputSizeTuneConfig, choose, choose_size, parse_sizes, tune_input_size
 
 from test_detector import SMALL, _dataset
 
@@ -32,6 +32,12 @@ def test_choose_size_prefers_accuracy_within_the_time_limit():
     assert choose_size(table, 100.0) == 320  # 384 ties with 320: the smaller wins
     assert choose_size(table, 50.0) == 256
     assert choose_size(table, 10.0) is None
+    # With proposals: an AP50 tie at one size goes to the faster row.
+    pairs = [{"size": 256, "proposals": 300, "mask_AP50": 0.74, "ms_per_image": 70.0},
+             {"size": 256, "proposals": 100, "mask_AP50": 0.74, "ms_per_image": 58.0},
+             {"size": 256, "proposals": 50, "mask_AP50": 0.73, "ms_per_image": 55.0}]
+    assert choose(pairs, None)["proposals"] == 100 and choose(pairs, 56.0)["proposals"] == 50
+    assert choose(pairs, 50.0) is None
     assert parse_sizes("256, 320") == (256, 320)
     with pytest.raises(ValueError, match="comma-separated whole pixel counts"):
         parse_sizes("256,big")
@@ -70,7 +76,7 @@ def test_train_detector_drops_a_tuned_size(tmp_path, caplog):
         train_detector(DetectorTrainConfig(data=str(tmp_path / "data"), out=str(tmp_path / "run"), epochs=1,
                                            batch_size=2, lr=0.001, image_size=64, val_fraction=0.5,
                                            init=str(tmp_path / "tuned.pt"), model=SMALL))
-    assert "tuned inference size (96 px) is dropped" in caplog.text
+    assert "tuned inference size (96 px, 300 proposals) is dropped" in caplog.text
     assert load_detector_checkpoint(tmp_path / "run" / "detector.pt")[1].inference_size is None
 
 
@@ -86,6 +92,8 @@ def test_tune_detector_command_and_refusals(tmp_path, capsys):
     assert rc == 0 and "<- chosen" in out and "64 px" in out and "80 px" in out
     tuned_bytes = (tmp_path / "t.pt").read_bytes()
     bad = [(["--sizes", "64,64"], "repeats a size"), (["--sizes", "16"], "must lie in"),
+           (["--proposals", "100,100"], "--proposals must name distinct"), (["--proposals", "0"], "must lie in [1, 500]"),
+           (["--proposals", "501"], "must lie in [1, 500]"), (["--proposals", "many"], "--proposals must be comma-separated"),
            (["--sizes", "64,x"], "comma-separated"), (["--max-ms", "0"], "--max-ms must be > 0"),
            (["--max-ms", "1e-9"], "no size is within --max-ms"), (["--val-fraction", "1.5"], "--val-fraction must be"),
            (["--timing-rounds", "0"], "must be >= 1")]
@@ -114,3 +122,31 @@ def test_bench_tracking_refuses_a_missing_detector(tmp_path, capsys, bench_scrip
     with pytest.raises(SystemExit) as stop:
         bench_script("bench_tracking").main(["--detector", str(tmp_path / "nope.pt")])
     assert stop.value.code == 2 and "does not exist" in capsys.readouterr().err
+
+
+def test_tune_with_proposals_writes_the_chosen_pair(tmp_path):
+    _dataset(tmp_path / "data", n=4)
+    save_detector_checkpoint(tmp_path / "d.pt", build_maskrcnn(SMALL).eval(), SMALL)
+    report = tune_input_size(InputSizeTuneConfig(ckpt=str(tmp_path / "d.pt"), data=str(tmp_path / "data"),
+                                                 out=str(tmp_path / "tuned.pt"), sizes=(64, 80), proposals=(300, 20),
+                                                 val_fraction=0.5, timing_images=1, timing_rounds=2))
+    assert [(row["size"], row["proposals"]) for row in report["table"]] == [(64, 300), (64, 20), (80, 300), (80, 20)]
+    best = choose(report["table"], None)
+    assert (report["chosen"], report["chosen_proposals"]) == (best["size"], best["proposals"])
+    loaded, cfg, _ = load_detector_checkpoint(tmp_path / "tuned.pt")
+    assert (cfg.inference_size, cfg.test_proposals) == (best["size"], best["proposals"])
+    assert loaded.rpn._post_nms_top_n["testing"] == best["proposals"]
+
+
+def test_train_detector_drops_tuned_proposals(tmp_path, caplog):
+    from pipeline.detector.train import DetectorTrainConfig, train_detector
+
+    _dataset(tmp_path / "data", n=4)
+    tuned = DetectorConfig(**{**SMALL.to_dict(), "test_proposals": 20})
+    save_detector_checkpoint(tmp_path / "tuned.pt", build_maskrcnn(tuned).eval(), tuned)
+    with caplog.at_level("WARNING", logger="lapose.detector"):
+        train_detector(DetectorTrainConfig(data=str(tmp_path / "data"), out=str(tmp_path / "run"), epochs=1,
+                                           batch_size=2, lr=0.001, image_size=64, val_fraction=0.5,
+                                           init=str(tmp_path / "tuned.pt"), model=SMALL))
+    assert "20 proposals) is dropped" in caplog.text
+    assert load_detector_checkpoint(tmp_path / "run" / "detector.pt")[1].test_proposals == DetectorConfig().test_proposals
