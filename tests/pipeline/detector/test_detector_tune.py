@@ -66,18 +66,21 @@ def test_tune_writes_a_copy_with_the_chosen_size(tmp_path):
     assert det.config.inference_sizes()[0] == report["chosen"]
 
 
-def test_train_detector_drops_a_tuned_size(tmp_path, caplog):
+@pytest.mark.parametrize("tuning, message", [({"inference_size": 96}, "tuned inference size (96 px, 300 proposals) is dropped"),
+                                             ({"test_proposals": 20}, "(None px, 20 proposals) is dropped")])
+def test_train_detector_drops_a_tuned_size_and_proposals(tmp_path, caplog, tuning, message):
     from pipeline.detector.train import DetectorTrainConfig, train_detector
 
     _dataset(tmp_path / "data", n=4)
-    tuned = DetectorConfig(**{**SMALL.to_dict(), "inference_size": 96})
+    tuned = DetectorConfig(**{**SMALL.to_dict(), **tuning})
     save_detector_checkpoint(tmp_path / "tuned.pt", build_maskrcnn(tuned).eval(), tuned)
     with caplog.at_level("WARNING", logger="lapose.detector"):
         train_detector(DetectorTrainConfig(data=str(tmp_path / "data"), out=str(tmp_path / "run"), epochs=1,
                                            batch_size=2, lr=0.001, image_size=64, val_fraction=0.5,
                                            init=str(tmp_path / "tuned.pt"), model=SMALL))
-    assert "tuned inference size (96 px, 300 proposals) is dropped" in caplog.text
-    assert load_detector_checkpoint(tmp_path / "run" / "detector.pt")[1].inference_size is None
+    assert message in caplog.text
+    out_cfg = load_detector_checkpoint(tmp_path / "run" / "detector.pt")[1]
+    assert out_cfg.inference_size is None and out_cfg.test_proposals == DetectorConfig().test_proposals
 
 
 def test_tune_detector_command_and_refusals(tmp_path, capsys):
@@ -137,16 +140,3 @@ def test_tune_with_proposals_writes_the_chosen_pair(tmp_path):
     assert (cfg.inference_size, cfg.test_proposals) == (best["size"], best["proposals"])
     assert loaded.rpn._post_nms_top_n["testing"] == best["proposals"]
 
-
-def test_train_detector_drops_tuned_proposals(tmp_path, caplog):
-    from pipeline.detector.train import DetectorTrainConfig, train_detector
-
-    _dataset(tmp_path / "data", n=4)
-    tuned = DetectorConfig(**{**SMALL.to_dict(), "test_proposals": 20})
-    save_detector_checkpoint(tmp_path / "tuned.pt", build_maskrcnn(tuned).eval(), tuned)
-    with caplog.at_level("WARNING", logger="lapose.detector"):
-        train_detector(DetectorTrainConfig(data=str(tmp_path / "data"), out=str(tmp_path / "run"), epochs=1,
-                                           batch_size=2, lr=0.001, image_size=64, val_fraction=0.5,
-                                           init=str(tmp_path / "tuned.pt"), model=SMALL))
-    assert "20 proposals) is dropped" in caplog.text
-    assert load_detector_checkpoint(tmp_path / "run" / "detector.pt")[1].test_proposals == DetectorConfig().test_proposals
