@@ -176,9 +176,11 @@ def tune_input_size(cfg: InputSizeTuneConfig) -> dict:
               "chosen_proposals": None if best is None else best["proposals"]}
     if best is None:
         fastest = min(table, key=lambda row: row["ms_per_image"])
+        measured = "; ".join(f"{row['size']} px/{row['proposals']}: mask AP50 {_fmt(row['mask_AP50']).strip()}, "
+                             f"{row['ms_per_image']:.0f} ms" for row in table)
         raise ValueError(f"no size is within --max-ms {cfg.max_ms:g}: the fastest, {fastest['size']} px with "
                          f"{fastest['proposals']} proposals, took {fastest['ms_per_image']:.0f} ms per image; "
-                         f"nothing written")
+                         f"nothing written (measured: {measured})")
     tuned = dict(obj)
     tuned["config"] = replace(config, inference_size=best["size"], test_proposals=best["proposals"]).to_dict()
     tuned["metrics"] = {**obj.get("metrics", {}), "inference_size_tuning": report}

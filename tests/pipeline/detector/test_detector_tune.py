@@ -98,7 +98,7 @@ def test_tune_detector_command_and_refusals(tmp_path, capsys):
            (["--proposals", "100,100"], "--proposals must name distinct"), (["--proposals", "0"], "must lie in [1, 500]"),
            (["--proposals", "501"], "must lie in [1, 500]"), (["--proposals", "many"], "--proposals must be comma-separated"),
            (["--sizes", "64,x"], "comma-separated"), (["--max-ms", "0"], "--max-ms must be > 0"),
-           (["--max-ms", "1e-9"], "no size is within --max-ms"), (["--val-fraction", "1.5"], "--val-fraction must be"),
+           (["--max-ms", "1e-9"], "nothing written (measured: 64 px/300: mask AP50"), (["--val-fraction", "1.5"], "--val-fraction must be"),
            (["--timing-rounds", "0"], "must be >= 1")]
     for argv, message in bad:
         rc = main(["tune-detector", *common, "--sizes", "64", *argv, "--out", str(tmp_path / "bad.pt")])
