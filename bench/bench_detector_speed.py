@@ -4,9 +4,10 @@
         --data /work/data/bench/test --limit 500 --proposals 300,100,50 --threads 2 --rounds 7
 
 Variants of one checkpoint: ``unfolded`` (the model as trained, ``DetectorConfig.test_proposals``
-as stored) and ``folded/P`` for each ``--proposals`` P (the backbone's batch norms folded into
+as stored), ``folded/P`` for each ``--proposals`` P (the backbone's batch norms folded into
 its convs, :func:`pipeline.detector.inference.fold_batchnorm`, and P proposals kept after the
-RPN's NMS).  Each is scored (COCO box/mask AP50, pycocotools as ``lapose eval-detector``) on the
+RPN's NMS) and ``folded+channels_last/P`` (what ``Detector.from_checkpoint`` loads:
+:func:`pipeline.detector.inference.prepare_for_inference`).  Each is scored (COCO box/mask AP50, pycocotools as ``lapose eval-detector``) on the
 first ``--limit`` images of ``--data``, then timed on the 640×480 frames of ``--sequence``: one
 warm-up pass, then ``--rounds`` rounds, each running every variant once in a rotated order, so a
 drifting load on a shared machine hits every variant alike.  Prints one JSON object: per
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.detector import Detector, build_maskrcnn, load_detector_checkpoint
     from pipeline.detector.evaluate import evaluate_detector, select_prefixes
-    from pipeline.detector.inference import fold_batchnorm
+    from pipeline.detector.inference import fold_batchnorm, prepare_for_inference
     from pipeline.run.inputs import FrameReader, list_frames
 
     torch.set_num_threads(args.threads)
@@ -66,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
         model.load_state_dict(trained.state_dict())
         fold_batchnorm(model.backbone)
         variants[f"folded/{p}"] = Detector(model, cfg)
+        fast = build_maskrcnn(cfg).eval()
+        fast.load_state_dict(trained.state_dict())
+        variants[f"folded+channels_last/{p}"] = Detector(prepare_for_inference(fast), cfg)
 
     prefixes = select_prefixes(args.data, None, 0, args.limit) if args.limit else []
     report: dict = {"checkpoint": os.path.abspath(args.ckpt), "data": args.data and os.path.abspath(args.data),

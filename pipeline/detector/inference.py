@@ -78,11 +78,27 @@ def fold_batchnorm(module) -> int:
     return folded
 
 
-def load_inference_model(path: str | os.PathLike, device: str = DEFAULT_DEVICE):
-    """``load_detector_checkpoint`` with the backbone's batch norms folded (:func:`fold_batchnorm`)."""
-    model, config, obj = load_detector_checkpoint(path, device)
+def prepare_for_inference(model):
+    """Make an eval-mode Mask R-CNN faster on the CPU without changing its outputs (beyond float rounding).
+
+    The backbone's batch norms are folded into its convs (:func:`fold_batchnorm`) and it runs in
+    ``channels_last`` memory format (weights converted, each input converted by a forward pre-hook):
+    oneDNN's convolutions, MobileNetV3's depthwise ones above all, are faster in NHWC
+    (docs/benchmarks.md, "Detector speed").  For inference only: returns ``model``, changed in place.
+    """
+    import torch
+
     fold_batchnorm(model.backbone)
-    return model, config, obj
+    model.backbone.to(memory_format=torch.channels_last)
+    model.backbone.register_forward_pre_hook(
+        lambda _module, args: (args[0].contiguous(memory_format=torch.channels_last), *args[1:]))
+    return model
+
+
+def load_inference_model(path: str | os.PathLike, device: str = DEFAULT_DEVICE):
+    """``load_detector_checkpoint``, then :func:`prepare_for_inference`."""
+    model, config, obj = load_detector_checkpoint(path, device)
+    return prepare_for_inference(model), config, obj
 
 
 @dataclass
