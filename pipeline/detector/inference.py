@@ -90,9 +90,15 @@ def prepare_for_inference(model):
 
     fold_batchnorm(model.backbone)
     model.backbone.to(memory_format=torch.channels_last)
-    model.backbone.register_forward_pre_hook(
-        lambda _module, args: (args[0].contiguous(memory_format=torch.channels_last), *args[1:]))
+    model.backbone.register_forward_pre_hook(_channels_last_input)
     return model
+
+
+def _channels_last_input(_module, args: tuple) -> tuple:
+    """Forward pre-hook: the first input in ``channels_last`` (a named function, so the model still pickles)."""
+    import torch
+
+    return (args[0].contiguous(memory_format=torch.channels_last), *args[1:])
 
 
 def load_inference_model(path: str | os.PathLike, device: str = DEFAULT_DEVICE):

@@ -202,6 +202,9 @@ def test_detector_from_checkpoint_is_folded_channels_last_and_agrees(tmp_path):
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in det.model.backbone.modules())
     convs = [m for m in det.model.backbone.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1)]
     assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
+    import pickle
+
+    pickle.loads(pickle.dumps(det.model))   # a prepared model still pickles (no lambda hook)
     unfolded, cfg, _ = load_detector_checkpoint(tmp_path / "d.pt")
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in unfolded.backbone.modules())
     image = np.random.default_rng(2).integers(0, 255, (64, 80, 3), dtype=np.uint8)
