@@ -126,7 +126,11 @@ def test_tied_scores_are_ordered_as_the_public_code_orders_them(crowded):
     matched = np.zeros(40, bool)
     matched[:10] = True
     assert voc_ap(matched, scores, 10) != pytest.approx(1.0)          # the public order puts these last
-    assert np.array_equal(np.argsort(scores)[::-1][:3], [39, 38, 37])
+    # Which tie comes first is numpy's business (its argsort uses a SIMD sort on AVX-512 CPUs, so the
+    # order differs between machines); what must hold is that voc_ap ranks exactly as the public
+    # np.argsort(scores)[::-1] does on this machine: the same ranking made explicit by distinct scores.
+    order = np.argsort(scores)[::-1]
+    assert voc_ap(matched, scores, 10) == pytest.approx(voc_ap(matched[order], np.linspace(1.0, 0.0, 40), 10))
 
 
 def test_descending_score_order_is_numpys_argsort_reversed():
