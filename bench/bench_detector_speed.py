@@ -53,9 +53,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from pipeline.detector import Detector, build_maskrcnn, load_detector_checkpoint
+    from pipeline.detector import Detector, load_detector_checkpoint
     from pipeline.detector.evaluate import evaluate_detector, select_prefixes
-    from pipeline.detector.inference import fold_batchnorm, prepare_for_inference
+    from pipeline.detector.inference import fold_batchnorm, prepare_for_inference, rebuilt_with
     from pipeline.run.inputs import FrameReader, list_frames
 
     torch.set_num_threads(args.threads)
@@ -63,13 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     variants: dict[str, Detector] = {f"unfolded/{config.test_proposals}": Detector(trained, config)}
     for p in proposals:
         cfg = replace(config, test_proposals=p)
-        model = build_maskrcnn(cfg).eval()
-        model.load_state_dict(trained.state_dict())
-        fold_batchnorm(model.backbone)
-        variants[f"folded/{p}"] = Detector(model, cfg)
-        fast = build_maskrcnn(cfg).eval()
-        fast.load_state_dict(trained.state_dict())
-        variants[f"folded+channels_last/{p}"] = Detector(prepare_for_inference(fast), cfg)
+        folded = rebuilt_with(trained, cfg)
+        fold_batchnorm(folded.backbone)
+        variants[f"folded/{p}"] = Detector(folded, cfg)
+        variants[f"folded+channels_last/{p}"] = Detector(prepare_for_inference(rebuilt_with(trained, cfg)), cfg)
 
     prefixes = select_prefixes(args.data, None, 0, args.limit) if args.limit else []
     report: dict = {"checkpoint": os.path.abspath(args.ckpt), "data": args.data and os.path.abspath(args.data),

@@ -101,6 +101,13 @@ def _channels_last_input(_module, args: tuple) -> tuple:
     return (args[0].contiguous(memory_format=torch.channels_last), *args[1:])
 
 
+def rebuilt_with(model, config: DetectorConfig, device: str = "cpu"):
+    """A fresh eval-mode Mask R-CNN for ``config`` carrying ``model``'s weights (e.g. other ``test_proposals``)."""
+    rebuilt = build_maskrcnn(config).to(device).eval()
+    rebuilt.load_state_dict(model.state_dict())
+    return rebuilt
+
+
 def load_inference_model(path: str | os.PathLike, device: str = DEFAULT_DEVICE):
     """``load_detector_checkpoint``, then :func:`prepare_for_inference`."""
     model, config, obj = load_detector_checkpoint(path, device)

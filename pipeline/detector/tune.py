@@ -26,8 +26,8 @@ from lapose.formats.atomic import atomic_write_bytes
 
 from .data import load_targets
 from .evaluate import DEFAULT_MIN_SCORE, evaluate_detector, select_prefixes
-from .inference import Detector, load_detector_checkpoint, prepare_for_inference
-from .model import MAX_INPUT_SIZE, MAX_TEST_PROPOSALS, MIN_INPUT_SIZE, build_maskrcnn
+from .inference import Detector, load_detector_checkpoint, prepare_for_inference, rebuilt_with
+from .model import MAX_INPUT_SIZE, MAX_TEST_PROPOSALS, MIN_INPUT_SIZE
 
 
 @dataclass(frozen=True)
@@ -140,9 +140,7 @@ def tune_input_size(cfg: InputSizeTuneConfig) -> dict:
     proposals = cfg.proposals or (config.test_proposals,)
     models = {}
     for p in proposals:  # one inference model (prepare_for_inference) per number of proposals, same weights
-        model = build_maskrcnn(replace(config, test_proposals=p)).to(device).eval()
-        model.load_state_dict(trained.state_dict())
-        models[p] = prepare_for_inference(model)
+        models[p] = prepare_for_inference(rebuilt_with(trained, replace(config, test_proposals=p), device))
 
     def use(size: int, p: int) -> Detector:
         """The model with ``p`` proposals, its resize transform set to ``size``, as a Detector."""
