@@ -80,6 +80,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     seq.add_argument("--categories", default=None,
                      help="comma-separated categories to draw from (default: all six; different ones first)")
     seq.add_argument("--split", choices=("train", "test"), default="test", help="shape pool to draw from")
+    seq.add_argument("--pool-size", type=int, default=0, metavar="N",
+                     help="shapes per category to draw from (default 0: the whole pool, 25 shapes); a small pool "
+                          "makes the same objects recur across sequences, as a user's own objects do")
     seq.add_argument("--frame-format", choices=("png", "jpg"), default="png",
                      help="colour frames as lossless PNG (default) or JPEG (about a third of the size)")
     seq.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100 of --frame-format jpg")
@@ -166,7 +169,7 @@ def run_sequence(args) -> int:
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=args.objects,
                         max_objects=args.objects, max_distractors=0, appearance=args.appearance, **SEQUENCE_VIEW)
     config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,
-                            objects=args.objects, split=args.split, workers=args.workers,
+                            objects=args.objects, split=args.split, pool_size=args.pool_size, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,
                             frame_format=args.frame_format, jpeg_quality=args.jpeg_quality,
                             progress=not args.no_progress)

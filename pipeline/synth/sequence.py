@@ -78,6 +78,8 @@ class SequenceConfig:
             raise ValueError(f"--workers must be >= 1, got {self.workers}")
         if self.seed < 0:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if self.pool_size < 0:
+            raise ValueError(f"--pool-size must be >= 0 (0: the whole pool), got {self.pool_size}")
         if not 0.0 <= self.sweep_deg <= 360.0:
             raise ValueError(f"--sweep must be in [0, 360] degrees, got {self.sweep_deg}")
         if self.frame_format not in FRAME_FORMATS:
@@ -223,6 +225,8 @@ def render_sequence(config: SequenceConfig) -> dict:
     settings.update(appearance_settings(config.scene.appearance))  # none for "plain" (earlier records)
     settings.update({k: getattr(config.scene, k) for k in ("focal_jitter", "principal_jitter")
                      if getattr(config.scene, k)})
+    if config.pool_size:  # the whole pool keeps the settings record of earlier versions
+        settings["pool_size"] = config.pool_size
     if config.frame_format != "png":  # PNG sequences keep the settings record of earlier versions
         settings.update(frame_format=config.frame_format, jpeg_quality=config.jpeg_quality)
     settings_path = os.path.join(config.out, PROGRESS_DIR, f"{RECORD_NAME}.config.json")

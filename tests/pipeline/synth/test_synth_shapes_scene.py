@@ -116,6 +116,22 @@ def test_camera_paths_are_smooth_and_keep_objects_in_view(path):
     np.testing.assert_array_equal(poses[7], poses2[7])
 
 
+def test_a_small_pool_makes_the_same_objects_recur_across_sequences():
+    def models(seed, pool_size):
+        config = SequenceConfig(out="unused", frames=4, seed=seed, objects=4, pool_size=pool_size,
+                                scene=SceneConfig(intrinsics=SMALL_CAMERA, max_distractors=0))
+        return {o.shape.shape_id: o.scale for o in build_scene(config)[0].objects}
+    small = [models(seed, 2) for seed in range(8)]
+    names = {n for m in small for n in m}
+    assert {n.rsplit("_", 1)[1] for n in names} <= {"0000", "0001"}
+    # an object keeps its own size wherever it recurs
+    assert all(m[n] == pytest.approx(make_shape(*parse_shape_id(n)).diagonal) for m in small for n in m)
+    whole = {n for seed in range(8) for n in models(seed, 0)}
+    assert len(whole) > len(names)
+    with pytest.raises(ValueError, match="--pool-size"):
+        SequenceConfig(out="unused", frames=4, pool_size=-1)
+
+
 def test_worker_core_sets_are_disjoint_and_only_when_they_fit(monkeypatch):
     import os
 
