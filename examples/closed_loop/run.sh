@@ -25,6 +25,8 @@
 #               by every run, before and after [models/scale_default.pt when present]
 #   CORRECT_FUSE  `lapose run --fuse` of the sequences to correct [on]: with the solved world (world.json) the
 #               add-on shows one proxy per object and one correction counts for all its frames; off: per frame
+#   POOL_SIZE   shapes per category the sequences draw from (`lapose data sequence --pool-size`) [0: the whole
+#               test pool, 25 per category]; e.g. 2: the same objects recur across the sequences, as a user's own do
 #   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
 # The last line is `closed loop: before X% after Y%` (share of held-out instances within 10 deg and 0.2 d).
 # OUT/result.json holds every figure; OUT/train/model.pt is the fine-tuned model.
@@ -46,6 +48,7 @@ TRAIN_ONLY=${TRAIN_ONLY:-}
 LR=${LR:-}
 COORD_WEIGHT=${COORD_WEIGHT:-}
 PRECISION=${PRECISION:-auto}
+POOL_SIZE=${POOL_SIZE:-0}
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
   FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
@@ -62,6 +65,9 @@ if [ ! -f "$BASE" ]; then echo "closed loop: error: base model $BASE not found" 
 case "$PRECISION" in auto|fp32|bf16) ;; *) echo "closed loop: error: PRECISION=$PRECISION is not one of auto, fp32, bf16" >&2; exit 2;; esac
 if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
 NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
+if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
+  echo "closed loop: error: POOL_SIZE=$POOL_SIZE is not a whole number >= 0 (0: the whole pool; e.g. POOL_SIZE=2)" >&2; exit 2
+fi
 for var in LR COORD_WEIGHT; do
   if [ -n "${!var}" ] && ! [[ "${!var}" =~ $NUMBER ]]; then
     echo "closed loop: error: $var=${!var} is not a number >= 0 (e.g. $var=0.05)" >&2; exit 2
@@ -75,7 +81,7 @@ log() { echo "[$(date +%H:%M:%S)] $*"; }
 #    Every sequence is one command with its seed; the default model saw only the plain look.
 render() {  # render SET SEED
   local dir="$DATA/$1/seq$2"
-  nice -n 5 "$LAPOSE" data sequence --out "$dir" --frames $FRAMES --objects $OBJECTS --seed "$2" --appearance varied \
+  nice -n 5 "$LAPOSE" data sequence --out "$dir" --frames $FRAMES --objects $OBJECTS --seed "$2" --appearance varied --pool-size "$POOL_SIZE" \
     --intrinsics "$INTRINSICS" \
     --path handheld --sweep 90 --quality fast --workers 1 --no-progress > "$dir.render.json"
 }

@@ -84,3 +84,16 @@ def test_an_unknown_precision_is_refused_before_any_work(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "PRECISION=fp16 is not one of auto, fp32, bf16" in proc.stderr, proc.stderr
     assert not out.exists() and not (tmp_path / "data").exists()
+
+
+@pytest.mark.parametrize("value", ["-1", "two", "1.5"])
+def test_a_pool_size_that_is_not_a_whole_number_is_refused_before_any_work(tmp_path, value):
+    base = tmp_path / "base.pt"
+    base.write_bytes(b"only checked for existence before the settings")
+    out = tmp_path / "loop"
+    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
+           "LOOP_DATA": str(tmp_path / "data"), "POOL_SIZE": value}
+    proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and f"POOL_SIZE={value} is not a whole number" in proc.stderr, proc.stderr
+    assert not out.exists() and not (tmp_path / "data").exists()
