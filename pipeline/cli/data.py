@@ -53,6 +53,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--split", choices=("train", "test"), default="train",
                      help="train and test draw from disjoint shape sets")
+    gen.add_argument("--library-seed", type=int, default=0, metavar="S",
+                     help="seed of the shape library (default 0, the bench data's); another seed draws a pool "
+                          "of shapes that neither the train nor the test split of seed 0 holds, e.g. a "
+                          "validation split for choosing checkpoints")
     gen.add_argument("--objects", default="1-5", help="objects per image, 'N' or 'MIN-MAX' (default 1-5)")
     gen.add_argument("--distractors", type=int, default=2, help="at most this many distractor objects")
     gen.add_argument("--categories", default=None, help="comma-separated subset of the six categories")
@@ -147,7 +151,8 @@ def run_generate(args) -> int:
                         max_objects=hi, max_distractors=args.distractors, backgrounds=_list_images(args.backgrounds),
                         appearance=args.appearance, focal_jitter=args.focal_jitter,
                         principal_jitter=args.principal_jitter)
-    config = GenerateConfig(out=args.out, images=args.images, seed=args.seed, split=args.split, workers=args.workers,
+    config = GenerateConfig(out=args.out, images=args.images, seed=args.seed, split=args.split,
+                            library_seed=args.library_seed, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,
                             meshes=args.meshes, mesh_materials=args.mesh_materials == "own", limit=args.limit,
                             progress=not args.no_progress)

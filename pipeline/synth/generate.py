@@ -94,6 +94,8 @@ class GenerateConfig:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
         if self.pool_size < 0:
             raise ValueError(f"pool size must be >= 0, got {self.pool_size}")
+        if self.library_seed < 0:
+            raise ValueError(f"--library-seed must be >= 0, got {self.library_seed}")
         if self.limit is not None and self.limit < 0:
             raise ValueError(f"--limit must be >= 0, got {self.limit}")
 

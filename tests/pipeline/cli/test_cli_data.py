@@ -17,6 +17,8 @@ def test_cli_rejects_bad_arguments_before_rendering(tmp_path, capsys):
     assert "--intrinsics" in capsys.readouterr().err
     assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--categories", "cup"]) == 2
     assert "unknown category" in capsys.readouterr().err
+    assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--library-seed", "-1"]) == 2
+    assert "--library-seed must be >= 0" in capsys.readouterr().err
     assert main(["data", "generate", "--out", str(tmp_path / "d"), "--images", "1", "--backgrounds",
                  str(tmp_path / "nope")]) == 2
     assert "--backgrounds" in capsys.readouterr().err

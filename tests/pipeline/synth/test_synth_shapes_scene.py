@@ -63,6 +63,14 @@ def test_train_and_test_shape_sets_are_disjoint():
         parse_shape_id("mug_user_x")
 
 
+def test_another_library_seed_draws_shapes_neither_bench_pool_holds():
+    # a validation split (--library-seed 1) must not share shapes with the train or test pools of seed 0
+    for name in CATEGORIES:
+        bench = {make_shape(name, split, k).fingerprint() for split in ("train", "test") for k in range(12)}
+        other = {make_shape(name, "test", k, library_seed=1).fingerprint() for k in range(12)}
+        assert len(other) == 12 and not bench & other
+
+
 def test_user_mesh_is_normalised(tmp_path):
     box = trimesh.creation.box(extents=[0.3, 0.6, 0.2])
     box.apply_translation([1.0, 2.0, 3.0])
