@@ -421,6 +421,11 @@ class NocsInstanceDataset:
     def __len__(self) -> int:
         return len(self.refs)
 
+    def class_ids(self) -> np.ndarray:
+        """NOCS class id (1..6) of every instance, by global index."""
+        return np.array([int(self.sources[r.source].labels[r.image]["class_ids"][r.row]) for r in self.refs],
+                        np.int64)
+
     def set_epoch(self, epoch: int) -> None:
         """Change the augmentation stream (DataLoader workers copy the dataset at each new iterator)."""
         self.epoch = int(epoch)
@@ -479,11 +484,13 @@ class MixedSampler:
 
     Source i gets round(E·wᵢ/Σw) indices, drawn by walking through fresh random permutations of
     its instances (small sources repeat, large ones are subsampled), and the union is shuffled.
-    Deterministic in (seed, epoch): :meth:`set_epoch` before each epoch.
+    With ``instance_weights`` (one positive weight per global index, e.g. from per-category
+    weights) a source's indices are drawn with replacement in proportion to them instead; the
+    sources' shares stay exact.  Deterministic in (seed, epoch): :meth:`set_epoch` before each epoch.
     """
 
     def __init__(self, source_lengths: Sequence[int], weights: Sequence[float], samples_per_epoch: int,
-                 seed: int = 0) -> None:
+                 seed: int = 0, instance_weights: np.ndarray | None = None) -> None:
         if len(source_lengths) != len(weights) or not source_lengths:
             raise ValueError(f"{len(weights)} mixing weights for {len(source_lengths)} sources")
         if any(w <= 0 for w in weights) or any(n <= 0 for n in source_lengths):
@@ -496,6 +503,13 @@ class MixedSampler:
         self.seed = int(seed)
         self.epoch = 0
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+        self.instance_weights = None
+        if instance_weights is not None:
+            w = np.asarray(instance_weights, np.float64)
+            if w.shape != (sum(self.lengths),) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+                raise ValueError(f"instance_weights must be {sum(self.lengths)} positive finite numbers "
+                                 f"(one per instance), got shape {w.shape}")
+            self.instance_weights = w
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -512,6 +526,10 @@ class MixedSampler:
         rng = np.random.default_rng([self.seed, self.epoch, 7])
         parts = []
         for i, (n, k) in enumerate(zip(self.lengths, self.counts())):
+            if self.instance_weights is not None:
+                w = self.instance_weights[self.offsets[i]: self.offsets[i] + n]
+                parts.append(rng.choice(n, size=k, replace=True, p=w / w.sum()) + self.offsets[i])
+                continue
             reps = -(-k // n)
             perm = np.concatenate([rng.permutation(n) for _ in range(reps)])[:k] if k else np.zeros(0, np.int64)
             parts.append(perm + self.offsets[i])

@@ -28,11 +28,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 from timm.optim import Lookahead, RAdam
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from lapose.categories import CATEGORIES
 from lapose.data.dataset import (EpochTaggedSampler, MixedSampler, NocsInstanceDataset, SampleConfig, SourceSpec,
                                  collate)
 from lapose.device import resolve_device
@@ -81,6 +83,9 @@ class TrainConfig:
     epochs: int = 10
     batch_size: int = 16
     samples_per_epoch: int | None = None
+    #: Relative sampling weight per category, e.g. ``(("camera", 2.0), ("mug", 2.0))``; categories
+    #: not named keep 1.  Empty: every instance equally likely (the sources' mix still applies).
+    category_weights: tuple[tuple[str, float], ...] = ()
     workers: int = 2
     seed: int = 0
     device: str = "auto"
@@ -134,6 +139,17 @@ class TrainConfig:
                              "checkpoint to take the calibration from")
         if self.snapshot_every is not None and self.snapshot_every < 1:
             raise ValueError(f"snapshot_every (--snapshot-every) must be >= 1 epoch, got {self.snapshot_every}")
+        seen = set()
+        for name, weight in self.category_weights:
+            if name not in CATEGORIES:
+                raise ValueError(f"category_weights (--category-weights): unknown category {name!r}; expected "
+                                 f"one of {', '.join(CATEGORIES)}")
+            if name in seen:
+                raise ValueError(f"category_weights (--category-weights): {name!r} is given twice")
+            seen.add(name)
+            if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight > 0):
+                raise ValueError(f"category_weights (--category-weights): the weight of {name!r} must be a finite "
+                                 f"number > 0, got {weight!r}")
         if self.size_head is not None and self.size_head not in SIZE_HEAD_FEATURES:
             raise ValueError(f"size_head (--size-head) must be one of {', '.join(SIZE_HEAD_FEATURES)}, got "
                              f"{self.size_head!r}")
@@ -328,8 +344,7 @@ class _Run:
         self.sample_config = sample
         self.dataset = NocsInstanceDataset(config.sources, sample, seed=config.seed)
         spe = config.samples_per_epoch or len(self.dataset)
-        self.sampler = MixedSampler(self.dataset.source_lengths, [s.weight for s in config.sources], spe,
-                                    seed=config.seed)
+        self.sampler = self._sampler(spe)
         self.instances_seen_by_epoch: list[int] = []
         self.steps_per_epoch = max(spe // config.batch_size, 1)
         self.total_steps = self.steps_per_epoch * config.epochs
@@ -341,14 +356,24 @@ class _Run:
         self.optimizer = build_optimizer(self.params, config.optim)
         self._loader = None
 
+    def _sampler(self, samples_per_epoch: int) -> MixedSampler:
+        """The epoch sampler of the current dataset: the sources' mix, and the category weights if any."""
+        instance_weights = None
+        if self.config.category_weights:
+            per_class = np.ones(len(CATEGORIES) + 1)
+            for name, weight in self.config.category_weights:
+                per_class[CATEGORIES.index(name) + 1] = weight
+            instance_weights = per_class[self.dataset.class_ids()]
+        return MixedSampler(self.dataset.source_lengths, [s.weight for s in self.config.sources], samples_per_epoch,
+                            seed=self.config.seed, instance_weights=instance_weights)
+
     def loader(self, epoch: int):
         """The DataLoader of ``epoch``.  One loader serves every epoch (its workers stay alive; the
         epoch travels with each index) unless the sources are re-read every epoch."""
 
         if self.config.refresh_sources and epoch > 0:
             self.dataset = NocsInstanceDataset(self.config.sources, self.sample_config, seed=self.config.seed)
-            self.sampler = MixedSampler(self.dataset.source_lengths, [s.weight for s in self.config.sources],
-                                        self.sampler.samples_per_epoch, seed=self.config.seed)
+            self.sampler = self._sampler(self.sampler.samples_per_epoch)
             self._loader = None
         self.instances_seen_by_epoch.append(len(self.dataset))
         self.dataset.set_epoch(epoch)

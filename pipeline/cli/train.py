@@ -27,6 +27,28 @@ def parse_mix(text: str | None, n_sources: int) -> list[float]:
     return weights
 
 
+def parse_category_weights(text: str | None) -> tuple[tuple[str, float], ...]:
+    """``--category-weights camera=2,mug=2`` → (("camera", 2.0), ("mug", 2.0)); None → ()."""
+    if text is None:
+        return ()
+    from lapose.categories import CATEGORIES
+
+    pairs = []
+    for item in (p.strip() for p in text.split(",")):
+        name, sep, value = item.partition("=")
+        try:
+            weight = float(value)
+        except ValueError:
+            weight = None
+        if not sep or weight is None:
+            raise ValueError(f"--category-weights {text!r}: expected CATEGORY=WEIGHT pairs like camera=2,mug=2")
+        if name.strip() not in CATEGORIES:
+            raise ValueError(f"--category-weights {text!r}: unknown category {name.strip()!r}; expected one of "
+                             f"{', '.join(CATEGORIES)}")
+        pairs.append((name.strip(), weight))
+    return tuple(pairs)
+
+
 def parse_frame_size(text: str | None) -> tuple[int, int] | None:
     """``640x480`` → (640, 480); None stays None."""
     if text is None:
@@ -45,6 +67,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="NOCS-layout folder with <split>_list.txt (repeat to mix several; see --mix)")
     p.add_argument("--mix", default=None, help="mixing weights of the --data folders, e.g. 3:1 (default equal)")
     p.add_argument("--split", default="train", help="list file to read in every --data folder (default train)")
+    p.add_argument("--category-weights", default=None, metavar="CAT=W,...",
+                   help="sample these categories more (or less) often, e.g. camera=2,mug=2 (others keep 1)")
     p.add_argument("--frame-size", default=None,
                    help="resample frames to WIDTHxHEIGHT before cropping (e.g. 640x480 for half-size renders)")
     p.add_argument("--out", required=True, help="run folder (log.csv, last.pt, the final checkpoint)")
@@ -126,6 +150,7 @@ def _config(args):
     sources = tuple(SourceSpec(root=d, split=args.split, weight=w, frame_size=size) for d, w in zip(args.data, weights))
     return TrainConfig(out=args.out, sources=sources, preset=args.preset, ablation=getattr(args, "ablation", None),
                        epochs=args.epochs, batch_size=args.batch_size, samples_per_epoch=args.samples_per_epoch,
+                       category_weights=parse_category_weights(args.category_weights),
                        workers=args.workers, seed=args.seed, device=args.device, init=args.init, resume=args.resume,
                        dino_weights=getattr(args, "dino_weights", None), conv_weights=getattr(args, "conv_weights", None),
                        augment=not args.no_augment, dzi=not args.no_dzi, refresh_sources=args.refresh_sources, max_steps=args.max_steps,

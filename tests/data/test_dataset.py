@@ -147,6 +147,31 @@ def test_mixed_sampler_exact_shares_without_drift():
         MixedSampler([10, 10], [1.0], 5)
 
 
+def test_mixed_sampler_instance_weights_shift_the_draw_but_keep_source_shares():
+    # source 0: instances 0-49 weight 1, 50-99 weight 3; source 1 keeps its exact share
+    weights = np.r_[np.ones(50), np.full(50, 3.0), np.ones(3)]
+    sampler = MixedSampler([100, 3], [3, 1], samples_per_epoch=4000, seed=0, instance_weights=weights)
+    idx = sampler.indices()
+    assert (idx < 100).sum() == 3000 and (idx >= 100).sum() == 1000
+    heavy = ((idx >= 50) & (idx < 100)).sum() / 3000
+    assert 0.72 < heavy < 0.78  # 3/4 expected
+    assert np.array_equal(idx, sampler.indices())
+    plain = MixedSampler([100, 3], [3, 1], samples_per_epoch=4000, seed=0).indices()
+    assert 0.45 < ((plain >= 50) & (plain < 100)).sum() / 3000 < 0.55
+    with pytest.raises(ValueError, match="instance_weights"):
+        MixedSampler([100, 3], [3, 1], 40, instance_weights=np.ones(50))
+    with pytest.raises(ValueError, match="instance_weights"):
+        MixedSampler([2], [1], 4, instance_weights=np.array([1.0, 0.0]))
+
+
+def test_class_ids_follow_the_instance_index(nocs_tiny):
+    ds = NocsInstanceDataset([SourceSpec(str(nocs_tiny))], TINY, seed=0)
+    ids = ds.class_ids()
+    assert ids.shape == (len(ds),) and ids.min() >= 1 and ids.max() <= 6
+    for i in (0, len(ds) - 1):
+        assert int(ds.sample(i)["class_id"]) == ids[i]
+
+
 def test_mixing_two_roots(nocs_tiny):
     ds = NocsInstanceDataset([SourceSpec(str(nocs_tiny), weight=3), SourceSpec(str(nocs_tiny), split="test")], TINY)
     assert ds.source_lengths[0] > 0 and ds.source_lengths[1] > 0 and len(ds) == sum(ds.source_lengths)

@@ -19,11 +19,14 @@ def test_parse_mix():
 
 def test_cli_train_and_train_scale(tmp_path, capsys):
     rc = main(["train", "--preset", "tiny", "--data", str(FIXTURE), "--data", str(FIXTURE), "--mix", "3:1",
+               "--category-weights", "camera=2, mug=0.5",
                "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "4", "--samples-per-epoch", "8",
                "--workers", "0", "--device", "cpu", "--no-progress", "--warmup-steps", "1"])
     assert rc == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["steps"] == 2 and Path(report["final"]).exists()
+    recorded = json.loads((tmp_path / "run" / "train_config.json").read_text())
+    assert recorded["category_weights"] == [["camera", 2.0], ["mug", 0.5]]
     rc = main(["train-scale", "--preset", "tiny", "--data", str(FIXTURE), "--out", str(tmp_path / "scale"),
                "--epochs", "1", "--batch-size", "4", "--samples-per-epoch", "8", "--workers", "0", "--device", "cpu",
                "--no-progress"])
@@ -58,6 +61,11 @@ def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, comm
     (["--coord-weight", "-1"], "--coord-weight.*finite number >= 0, got -1"),
     (["--coord-weight", "nan"], "--coord-weight.*finite number >= 0, got nan"),
     (["--coord-weight", "heavy"], "--coord-weight.*invalid float value"),
+    (["--category-weights", "camera"], "--category-weights.*CATEGORY=WEIGHT"),
+    (["--category-weights", "camera=lots"], "--category-weights.*CATEGORY=WEIGHT"),
+    (["--category-weights", "cup=2"], "--category-weights.*unknown category 'cup'"),
+    (["--category-weights", "camera=0"], "--category-weights.*'camera' must be a finite number > 0, got 0.0"),
+    (["--category-weights", "mug=2,mug=3"], "--category-weights.*'mug' is given twice"),
 ])
 def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
     import re
