@@ -28,11 +28,10 @@ def parse_mix(text: str | None, n_sources: int) -> list[float]:
 
 
 def parse_category_weights(text: str | None) -> tuple[tuple[str, float], ...]:
-    """``--category-weights camera=2,mug=2`` → (("camera", 2.0), ("mug", 2.0)); None → ()."""
+    """``--category-weights camera=2,mug=2`` → (("camera", 2.0), ("mug", 2.0)); None → ().  Only the
+    syntax is checked here; names and values are checked by :class:`lapose.training.TrainConfig`."""
     if text is None:
         return ()
-    from lapose.categories import CATEGORIES
-
     pairs = []
     for item in (p.strip() for p in text.split(",")):
         name, sep, value = item.partition("=")
@@ -42,9 +41,6 @@ def parse_category_weights(text: str | None) -> tuple[tuple[str, float], ...]:
             weight = None
         if not sep or weight is None:
             raise ValueError(f"--category-weights {text!r}: expected CATEGORY=WEIGHT pairs like camera=2,mug=2")
-        if name.strip() not in CATEGORIES:
-            raise ValueError(f"--category-weights {text!r}: unknown category {name.strip()!r}; expected one of "
-                             f"{', '.join(CATEGORIES)}")
         pairs.append((name.strip(), weight))
     return tuple(pairs)
 
