@@ -105,6 +105,10 @@ class TrainConfig:
     #: Train only these top-level modules of the network (e.g. ``("size_head",)``); the others
     #: are frozen.  Empty: train everything.
     train_only: tuple[str, ...] = ()
+    #: With ``init``: weight λ of an L2-SP penalty λ·Σ(θ − θ_init)² over the trained parameters
+    #: (Li et al., ICML 2018), added to the total loss.  It keeps a short fine-tune near the model it
+    #: starts from, so that it forgets less of what that model knew.  0: off.
+    anchor_weight: float = 0.0
     resume: bool = False
     dino_weights: str | None = None
     conv_weights: str | None = None
@@ -137,6 +141,11 @@ class TrainConfig:
         if self.keep_depth_calibration and not self.init:
             raise ValueError("keep_depth_calibration (--keep-depth-calibration) needs init (--init): a calibrated "
                              "checkpoint to take the calibration from")
+        if not (isinstance(self.anchor_weight, (int, float)) and math.isfinite(self.anchor_weight)
+                and self.anchor_weight >= 0):
+            raise ValueError(f"anchor_weight (--anchor-weight) must be a finite number >= 0, got {self.anchor_weight!r}")
+        if self.anchor_weight > 0 and not self.init:
+            raise ValueError("anchor_weight (--anchor-weight) needs init (--init): the weights to stay near")
         if self.snapshot_every is not None and self.snapshot_every < 1:
             raise ValueError(f"snapshot_every (--snapshot-every) must be >= 1 epoch, got {self.snapshot_every}")
         seen = set()
@@ -330,7 +339,8 @@ class _Run:
     """The shared epoch/step loop of both trainers."""
     def __init__(self, config: TrainConfig, net: torch.nn.Module, sample: SampleConfig,
                  loss_fn: Callable[[torch.nn.Module, dict, str], dict], terms: tuple[str, ...], kind: str) -> None:
-        self.config, self.net, self.loss_fn, self.terms, self.kind = config, net, loss_fn, terms, kind
+        self.config, self.net, self.loss_fn, self.kind = config, net, loss_fn, kind
+        self.terms = (*terms, "anchor") if config.anchor_weight > 0 else tuple(terms)
         if config.batch_size < 2:
             raise ValueError(f"batch_size must be >= 2 (BatchNorm in the size head), got {config.batch_size}")
         if config.epochs < 1:
@@ -353,6 +363,9 @@ class _Run:
         #: Writes a loadable model checkpoint to a path (set by the trainer; None: no snapshots).
         self.save_snapshot: Callable[[Path], None] | None = None
         self.params = [p for p in net.parameters() if p.requires_grad]
+        #: L2-SP anchor: the trained parameters as loaded from ``init``.  Taken here, before a
+        #: ``--resume`` restores later weights in :meth:`run`, so a resumed run keeps the same anchor.
+        self.anchor = [p.detach().clone() for p in self.params] if config.anchor_weight > 0 else None
         self.optimizer = build_optimizer(self.params, config.optim)
         self._loader = None
 
@@ -445,6 +458,8 @@ class _Run:
                     for group in self.optimizer.param_groups:
                         group["lr"] = cfg.optim.lr * factor
                     terms = self.loss_fn(self.net, batch, self.precision)
+                    if self.anchor is not None:
+                        terms = self._with_anchor(terms)
                     loss = terms["total"]
                     if not torch.isfinite(loss):
                         raise FloatingPointError(f"non-finite loss at step {step}: {float(loss)}")
@@ -480,6 +495,12 @@ class _Run:
         final = save_final()
         return TrainResult(str(self.out), step, epoch + 1, seconds, seen / max(seconds, 1e-9), final, first, latest,
                            init_losses)
+
+    def _with_anchor(self, terms: dict) -> dict:
+        """``terms`` with the L2-SP penalty λ·Σ(θ − θ_init)² as ``anchor`` and added to ``total``."""
+        drift = sum(((p - p0) ** 2).sum() for p, p0 in zip(self.params, self.anchor))
+        anchor = self.config.anchor_weight * drift
+        return {**terms, "anchor": anchor, "total": terms["total"] + anchor}
 
     @torch.no_grad()
     def _eval_losses(self, batch: dict) -> dict:

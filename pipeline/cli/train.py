@@ -116,6 +116,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--train-only", action="append", default=None, metavar="MODULE",
                    help="train only this top-level module of the network (repeatable, e.g. size_head); the rest "
                         "is frozen")
+    p.add_argument("--anchor-weight", type=float, default=0.0, metavar="LAMBDA",
+                   help="with --init: add LAMBDA x the squared distance of the trained weights from --init's to the "
+                        "loss (L2-SP), so a short fine-tune forgets less (default 0: off)")
     p.add_argument("--snapshot-every", type=int, default=None, metavar="EPOCHS",
                    help="also write OUT/snapshots/step_NNNNNNN.pt every this many epochs (learning curves)")
     p.add_argument("--dino-weights", default=None, help="local DINOv2 weights file (the stream is then frozen)")
@@ -156,6 +159,7 @@ def _config(args):
                        init_partial=getattr(args, "init_partial", False), size_head=getattr(args, "size_head", None),
                        keep_depth_calibration=getattr(args, "keep_depth_calibration", False),
                        snapshot_every=getattr(args, "snapshot_every", None),
+                       anchor_weight=getattr(args, "anchor_weight", 0.0),
                        train_only=tuple(getattr(args, "train_only", None) or ()))
 
 

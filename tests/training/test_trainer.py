@@ -257,3 +257,42 @@ def test_a_fine_tune_keeps_the_loss_weights_its_init_was_trained_with(tmp_path):
     bare = tmp_path / "bare.pt"
     save_checkpoint(bare, load_checkpoint(base.final).model)  # no provenance recorded
     assert recorded(train(_config(tmp_path / "bare", epochs=1, init=str(bare)))) == 0.1
+
+
+def _drift(ckpt_a, ckpt_b) -> float:
+    a, b = load_checkpoint(ckpt_a).model.state_dict(), load_checkpoint(ckpt_b).model.state_dict()
+    return sum(float(((b[k].float() - a[k].float()) ** 2).sum()) for k in a
+               if a[k].dtype.is_floating_point and "running" not in k)
+
+
+def test_the_anchor_keeps_a_fine_tune_near_its_init_and_resumes_identically(tmp_path, monkeypatch):
+    """anchor_weight (L2-SP): the anchored fine-tune moves less from init than the free one, logs its
+    penalty, and a killed anchored run resumes to the uninterrupted weights (the anchor stays init's)."""
+    base = train(_config(tmp_path / "base", epochs=1))
+    free = train(_config(tmp_path / "free", init=base.final, seed=3, epochs=5))
+    anchored = train(_config(tmp_path / "anchored", init=base.final, seed=3, epochs=5, anchor_weight=1e4))
+    assert _drift(base.final, anchored.final) < 0.5 * _drift(base.final, free.final)
+    rows = read_log(tmp_path / "anchored" / "log.csv")
+    assert rows[0]["anchor"] == 0.0 and rows[-1]["anchor"] > 0.0
+    assert "anchor" not in read_log(tmp_path / "free" / "log.csv")[0]
+
+    _kill_after_first_epoch(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(tmp_path / "killed", init=base.final, seed=3, epochs=5, anchor_weight=1e4))
+    monkeypatch.undo()
+    resumed = train(_config(tmp_path / "killed", init=base.final, seed=3, epochs=5, anchor_weight=1e4, resume=True))
+    ref, again = load_checkpoint(anchored.final).model.state_dict(), load_checkpoint(resumed.final).model.state_dict()
+    for key, value in ref.items():
+        assert torch.allclose(value.float(), again[key].float(), atol=1e-6), key
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(anchor_weight=-1.0), "finite number >= 0"),
+    (dict(anchor_weight=float("nan")), "finite number >= 0"),
+    (dict(anchor_weight=1.0), "needs init"),
+])
+def test_a_bad_anchor_weight_is_refused(tmp_path, changes, message):
+    with pytest.raises(ValueError, match=r"anchor_weight \(--anchor-weight\)"):
+        _config(tmp_path / "x", **changes)
+    with pytest.raises(ValueError, match=message):
+        _config(tmp_path / "x", **changes)

@@ -66,6 +66,9 @@ def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, comm
     (["--category-weights", "cup=2"], "--category-weights.*unknown category 'cup'"),
     (["--category-weights", "camera=0"], "--category-weights.*'camera' must be a finite number > 0, got 0.0"),
     (["--category-weights", "mug=2,mug=3"], "--category-weights.*'mug' is given twice"),
+    (["--anchor-weight", "1"], "--anchor-weight.*needs init"),
+    (["--anchor-weight", "-1", "--init", "x.pt"], "--anchor-weight.*finite number >= 0, got -1"),
+    (["--anchor-weight", "strong"], "--anchor-weight.*invalid float value"),
 ])
 def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
     import re
