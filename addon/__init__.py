@@ -487,9 +487,15 @@ class LAPOSE_OT_finetune(_NeedsImportedPoses, bpy.types.Operator):
     bl_label = "Fine-tune on my corrections"
     bl_options = {"REGISTER"}
 
-    steps: IntProperty(name="Steps", default=300, min=1, description="Training steps (batches of 16 crops)")
-    replay_weight: FloatProperty(name="Replay share", default=1.0, min=0.01,
-                                 description="Weight of the replay data against the corrections (1: as often)")
+    # Defaults: the closed loop's best measured recipe (docs/closed_loop.md).
+    minutes: FloatProperty(name="Minutes", default=15.0, min=0.0,
+                           description="Training time budget in minutes (0: none, Max steps alone decides)")
+    steps: IntProperty(name="Max steps", default=5000, min=1, description="At most this many steps (batches of 16 crops)")
+    lr: FloatProperty(name="Learning rate", default=2e-4, min=1e-7, precision=6,
+                      description="Peak learning rate of the fine-tune")
+    replay_weight: FloatProperty(name="Replay share", default=3.0, min=0.01,
+                                 description="Replay samples per correction sample (needs replay data in the "
+                                             "preferences; 3: three replay crops for each correction crop)")
     threads: IntProperty(name="Threads", default=0, min=0, description="torch CPU threads (0: torch's default)")
     preset: StringProperty(name="Preset", default="small", description="The base checkpoint's model preset")
     proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="MESH")
@@ -507,7 +513,7 @@ class LAPOSE_OT_finetune(_NeedsImportedPoses, bpy.types.Operator):
             self._job = finetune.start_finetune(
                 context.scene, prefs.lapose_command if prefs else "lapose", prefs.base_checkpoint if prefs else "",
                 bpy.path.abspath(prefs.replay_data) if prefs and prefs.replay_data else "", self.replay_weight,
-                self.steps, self.threads, self.preset)
+                self.steps, self.threads, self.preset, self.lr, self.minutes)
         except (ValueError, RuntimeError, FileNotFoundError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return False

@@ -3,15 +3,17 @@
 Everything with a model runs in the installed ``lapose`` command (an add-on preference) in
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
-    lapose train --init BASE --data WORK/samples [--data REPLAY --mix S:R] --out WORK/train
-                 --max-steps N --frame-size WxH --precision auto --keep-depth-calibration
+    lapose train --init BASE --data WORK/samples [--data REPLAY --mix 1:R] --out WORK/train --lr LR
+                 --max-steps N --time-budget-min M --frame-size WxH --precision auto --keep-depth-calibration
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
                (+ the options of the run whose poses were imported: its manifest.json)
 
 WORK is a fresh ``finetune/<n>/`` folder beside the imported poses.  The fine-tuned model is
 ``WORK/train/model.pt``, written atomically by the trainer at the end of training: an
 interrupted fine-tune leaves no model file, and the base checkpoint (e.g. the shipped
-``models/lapose_default.pt``) is only ever read.  The scene changes only after both commands
+``models/lapose_default.pt``) is only ever read.  The defaults (the whole network, learning rate 2e-4,
+three parts replay to one part corrections, 15 minutes) are the closed loop's best measured recipe
+(docs/closed_loop.md).  The scene changes only after both commands
 finished: the re-run poses are merged into the scene's current poses with :func:`merge_rerun`
 (an instance a person verified or corrected is never replaced) and re-imported.
 """
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -105,8 +108,16 @@ class FineTunePlan:
     camera: str
     run_options: tuple[str, ...] = ()
     replay: str = ""
-    replay_weight: float = 1.0
-    steps: int = 200
+    #: Replay samples drawn per correction sample (``--mix 1:R``); three to one kept the original test
+    #: split's 10° mAP within 1 point in the closed-loop measurements (docs/closed_loop.md).
+    replay_weight: float = 3.0
+    #: At most this many steps (batches of ``batch_size``).
+    steps: int = 5000
+    #: Peak learning rate (``lapose train --lr``); the trainer's 1e-3 is for training from scratch.
+    lr: float = 2e-4
+    #: Wall-clock budget of the training in minutes (``--time-budget-min``: the schedule is fitted so
+    #: that it ends within it); 0: no budget, ``steps`` alone decides.
+    minutes: float = 15.0
     #: The base checkpoint's model preset (``lapose train --preset``; the shipped model is "small").
     preset: str = "small"
     batch_size: int = 16
@@ -116,6 +127,12 @@ class FineTunePlan:
     def __post_init__(self) -> None:
         if self.steps < 1:
             raise FineTuneError(f"fine-tune steps must be >= 1, got {self.steps}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise FineTuneError(f"fine-tune learning rate must be a finite number > 0, got {self.lr}")
+        if not (math.isfinite(self.minutes) and self.minutes >= 0):
+            raise FineTuneError(f"fine-tune minutes must be a finite number >= 0 (0: no time budget), got {self.minutes}")
+        if not (math.isfinite(self.replay_weight) and self.replay_weight > 0):
+            raise FineTuneError(f"replay share must be a finite number > 0, got {self.replay_weight}")
         base = Path(self.base_checkpoint)
         if not base.is_file():
             raise FineTuneError(f"base checkpoint {base} not found: set it in the add-on preferences "
@@ -142,10 +159,12 @@ class FineTunePlan:
         cmd = [self.lapose, "train", "--preset", self.preset, "--init", self.base_checkpoint, "--data", self.samples]
         if self.replay:
             cmd += ["--data", self.replay, "--mix", f"1:{self.replay_weight:g}"]
-        cmd += ["--out", self.train_out, "--max-steps", str(self.steps), "--epochs", "1000",
+        cmd += ["--out", self.train_out, "--lr", f"{self.lr:g}", "--max-steps", str(self.steps), "--epochs", "100000",
                 "--batch-size", str(self.batch_size), "--frame-size", f"{self.frame_size[0]}x{self.frame_size[1]}",
                 "--warmup-steps", str(max(1, min(20, self.steps // 10))), "--workers", "1",
                 "--precision", "auto", "--keep-depth-calibration", "--no-progress"]
+        if self.minutes:
+            cmd += ["--time-budget-min", f"{self.minutes:g}"]
         if self.threads:
             cmd += ["--threads", str(self.threads)]
         return cmd
@@ -224,11 +243,15 @@ class FineTuneJob:
         return self.stage, self.progress()
 
     def progress(self) -> float:
-        """Share of the whole job done: training steps (log.csv rows) count 0.8, re-run frames 0.2."""
+        """Share of the whole job done: training counts 0.8 (steps done of ``steps``, or time spent of
+        ``minutes``, whichever is further), re-run frames 0.2."""
         if self.stage == "done":
             return 1.0
         if self.stage == "train":
-            return 0.8 * min(1.0, _csv_rows(os.path.join(self.plan.train_out, "log.csv")) / self.plan.steps)
+            share = _csv_rows(os.path.join(self.plan.train_out, "log.csv")) / self.plan.steps
+            if self.plan.minutes:
+                share = max(share, (time.monotonic() - self.started) / (60.0 * self.plan.minutes))
+            return 0.8 * min(1.0, share)
         if self.stage == "run":
             return 0.8 + 0.2 * _run_share(os.path.join(self.plan.rerun_out, "manifest.json"))
         return 0.0
@@ -331,8 +354,9 @@ def write_camera(path: str, K: np.ndarray, width: int, height: int) -> str:
 # --------------------------------------------------------------------------------------
 # In the scene: start (export + commands) and finish (merge + re-import)
 # --------------------------------------------------------------------------------------
-def start_finetune(scene, lapose: str, base_checkpoint: str, replay: str = "", replay_weight: float = 1.0,
-                   steps: int = 200, threads: int = 0, preset: str = "small") -> FineTuneJob:
+def start_finetune(scene, lapose: str, base_checkpoint: str, replay: str = "", replay_weight: float = 3.0,
+                   steps: int = 5000, threads: int = 0, preset: str = "small", lr: float = 2e-4,
+                   minutes: float = 15.0) -> FineTuneJob:
     """Check the inputs, export the reviewed instances as training samples into a fresh work
     folder and start the commands; the scene is not changed.  ``FineTuneError``/``ValueError``
     before anything is written when there is nothing to learn from or an input is missing."""
@@ -347,7 +371,8 @@ def start_finetune(scene, lapose: str, base_checkpoint: str, replay: str = "", r
                         samples=str(work / "samples"), work=str(work), run_input=manifest["inference"]["input"],
                         camera=str(work / "camera.json"), run_options=tuple(rerun_options(manifest)),
                         replay=os.path.abspath(replay) if replay else "", replay_weight=replay_weight, steps=steps,
-                        frame_size=(int(rec["width"]), int(rec["height"])), threads=threads, preset=preset)
+                        frame_size=(int(rec["width"]), int(rec["height"])), threads=threads, preset=preset,
+                        lr=lr, minutes=minutes)
     os.makedirs(work)
     exporter.export_training(scene, plan.samples, only_reviewed=True, split="train", partial_frames=True)
     write_camera(plan.camera, np.asarray(rec["K"]), rec["width"], rec["height"])

@@ -15,6 +15,9 @@
 #   LR          fine-tune peak learning rate [lapose train's default]
 #   COORD_WEIGHT  weight of the NOCS loss in the fine-tune (`lapose train --coord-weight`; the exported NOCS
 #               maps are the category proxy's, docs/closed_loop.md) [lapose train's default: the base's own]
+#   ANCHOR      L2-SP weight of the fine-tune (`lapose train --anchor-weight`: pulls the weights toward BASE's,
+#               so it forgets less) [0: off]
+#   TRAIN_SEED  the fine-tune's `lapose train --seed` [0]
 #   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
 #   PRECISION   the fine-tune's `lapose train --precision` (auto, fp32, bf16) [auto]
 #   REPLAY      NOCS-layout training root mixed in (the original training data, e.g. /work/data/bench);
@@ -47,6 +50,8 @@ REPLAY_MIX=${REPLAY_MIX:-1}
 TRAIN_ONLY=${TRAIN_ONLY:-}
 LR=${LR:-}
 COORD_WEIGHT=${COORD_WEIGHT:-}
+ANCHOR=${ANCHOR:-}
+TRAIN_SEED=${TRAIN_SEED:-0}
 PRECISION=${PRECISION:-auto}
 POOL_SIZE=${POOL_SIZE:-0}
 if [ $QUICK = 1 ]; then
@@ -68,7 +73,10 @@ NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
 if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
   echo "closed loop: error: POOL_SIZE=$POOL_SIZE is not a whole number >= 0 (0: the whole pool; e.g. POOL_SIZE=2)" >&2; exit 2
 fi
-for var in LR COORD_WEIGHT; do
+if ! [[ "$TRAIN_SEED" =~ ^[0-9]+$ ]]; then
+  echo "closed loop: error: TRAIN_SEED=$TRAIN_SEED is not a whole number >= 0 (e.g. TRAIN_SEED=1)" >&2; exit 2
+fi
+for var in LR COORD_WEIGHT ANCHOR; do
   if [ -n "${!var}" ] && ! [[ "${!var}" =~ $NUMBER ]]; then
     echo "closed loop: error: $var=${!var} is not a number >= 0 (e.g. $var=0.05)" >&2; exit 2
   fi
@@ -135,10 +143,11 @@ if [ -n "$REPLAY" ]; then REPLAY_ARGS=(--data "$REPLAY" --mix "1:$REPLAY_MIX"); 
 TRAIN_ONLY_ARGS=(); for m in $TRAIN_ONLY; do TRAIN_ONLY_ARGS+=(--train-only "$m"); done
 if [ -n "$LR" ]; then TRAIN_ONLY_ARGS+=(--lr "$LR"); fi
 if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"); fi
+if [ -n "$ANCHOR" ]; then TRAIN_ONLY_ARGS+=(--anchor-weight "$ANCHOR"); fi
 log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
   "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
-  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --precision "$PRECISION" --keep-depth-calibration \
+  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --seed "$TRAIN_SEED" --precision "$PRECISION" --keep-depth-calibration \
   --no-progress | tail -n 1 > "$OUT/train.json"
 
 # 5. Held-out footage again, with the fine-tuned model; score both.

@@ -273,3 +273,38 @@ def test_an_interrupted_finetune_leaves_the_base_model_and_writes_no_model(lp, t
     leftovers = set(os.listdir(plan.train_out)) - {"log.csv", "train_config.json", "last.pt"}
     assert leftovers == set(), leftovers
     assert os.listdir(base.parent) == ["lapose_default.pt"]
+
+
+def _plan(tmp_path, **changes):
+    finetune = submodule("finetune")
+    base = tmp_path / "base.pt"
+    base.write_bytes(b"x")
+    replay = tmp_path / "replay"
+    replay.mkdir(exist_ok=True)
+    (replay / "train_list.txt").write_text("train/0000\n")
+    fields = dict(lapose="lapose", base_checkpoint=str(base), samples=str(tmp_path / "s"), work=str(tmp_path / "w"),
+                  run_input=str(tmp_path / "in"), camera=str(tmp_path / "camera.json"), replay=str(replay))
+    return finetune.FineTunePlan(**{**fields, **changes})
+
+
+def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path):
+    """Whole network, lr 2e-4, replay 3:1, a 15-minute budget (docs/closed_loop.md); minutes=0: steps only."""
+    cmd = _plan(tmp_path).train_command()
+    option = lambda name: cmd[cmd.index(name) + 1]  # noqa: E731
+    assert option("--lr") == "0.0002" and option("--mix") == "1:3" and option("--time-budget-min") == "15"
+    assert "--train-only" not in cmd
+    steps_only = _plan(tmp_path, minutes=0.0, steps=40).train_command()
+    assert "--time-budget-min" not in steps_only and steps_only[steps_only.index("--max-steps") + 1] == "40"
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(lr=0.0), "learning rate must be a finite number > 0, got 0.0"),
+    (dict(lr=float("nan")), "learning rate must be a finite number > 0"),
+    (dict(minutes=-1.0), "minutes must be a finite number >= 0"),
+    (dict(minutes=float("inf")), "minutes must be a finite number >= 0"),
+    (dict(replay_weight=0.0), "replay share must be a finite number > 0"),
+])
+def test_a_fine_tune_plan_refuses_bad_settings(lp, tmp_path, changes, match):
+    with pytest.raises(submodule("finetune").FineTuneError, match=match):
+        _plan(tmp_path, **changes)
+    assert not (tmp_path / "w").exists()

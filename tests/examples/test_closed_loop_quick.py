@@ -31,7 +31,8 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
            "SCALE": "", "LOOP_DATA": str(tmp_path / "data"), "FRAMES": "2", "OBJECTS": "2",
            "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "3", "STEPS": "2",
            "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny"),
-           "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002", "COORD_WEIGHT": "0.05"}
+           "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002", "COORD_WEIGHT": "0.05", "ANCHOR": "0.5",
+           "TRAIN_SEED": "3"}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -45,6 +46,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     train_config = json.loads((out / "train" / "train_config.json").read_text())
     assert train_config["train_only"] == ["pnp_net", "size_head"] and train_config["optim"]["lr"] == 0.002
     assert train_config["loss"]["coord"] == 0.05
+    assert train_config["anchor_weight"] == 0.5 and train_config["seed"] == 3
     assert result["before"]["true_instances"] == result["after"]["true_instances"] >= 1
     # Corrections only in the first half (frame 0); the held-out second half (frame 1) is what is scored.
     assert all(c["frame"] == 0 for n in notes for c in n["corrected"])
@@ -61,7 +63,8 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     assert labels["corrected_here"]["within_10deg_0.2d"] == 1.0 and labels["corrected_here"]["median_t_norm"] < 0.01
 
 
-@pytest.mark.parametrize("var, value", [("COORD_WEIGHT", "heavy"), ("COORD_WEIGHT", "-1"), ("LR", "1e-3x")])
+@pytest.mark.parametrize("var, value", [("COORD_WEIGHT", "heavy"), ("COORD_WEIGHT", "-1"), ("LR", "1e-3x"),
+                                        ("ANCHOR", "strong")])
 def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var, value):
     base = tmp_path / "base.pt"
     base.write_bytes(b"only checked for existence before the settings")
@@ -86,14 +89,15 @@ def test_an_unknown_precision_is_refused_before_any_work(tmp_path):
     assert not out.exists() and not (tmp_path / "data").exists()
 
 
-@pytest.mark.parametrize("value", ["-1", "two", "1.5"])
-def test_a_pool_size_that_is_not_a_whole_number_is_refused_before_any_work(tmp_path, value):
+@pytest.mark.parametrize("var, value", [("POOL_SIZE", "-1"), ("POOL_SIZE", "two"), ("POOL_SIZE", "1.5"),
+                                        ("TRAIN_SEED", "-1"), ("TRAIN_SEED", "x")])
+def test_a_setting_that_is_not_a_whole_number_is_refused_before_any_work(tmp_path, var, value):
     base = tmp_path / "base.pt"
     base.write_bytes(b"only checked for existence before the settings")
     out = tmp_path / "loop"
     env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
-           "LOOP_DATA": str(tmp_path / "data"), "POOL_SIZE": value}
+           "LOOP_DATA": str(tmp_path / "data"), var: value}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and f"POOL_SIZE={value} is not a whole number" in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and f"{var}={value} is not a whole number" in proc.stderr, proc.stderr
     assert not out.exists() and not (tmp_path / "data").exists()
