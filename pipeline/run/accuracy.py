@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lapose.categories import is_symmetric
+from lapose.categories import CATEGORIES, is_symmetric
 from lapose.formats import nocs_dataset as nd
 from lapose.formats.poses import FramePoses
 from lapose.geometry import geodesic_angle_deg, y_axis_angle_deg
@@ -36,7 +36,7 @@ def pose_errors(frames: list[FramePoses], refs: list[FrameRef], min_box_iou: flo
         gt_ids = list(label["class_ids"])
         for inst in fp.instances:
             predicted += 1
-            cid = ["bottle", "bowl", "camera", "can", "laptop", "mug"].index(inst.category) + 1
+            cid = CATEGORIES.index(inst.category) + 1
             cands = [(box_iou(inst.bbox, label["bboxes"][j]), j) for j, c in enumerate(gt_ids) if c == cid]
             if not cands or max(cands)[0] < min_box_iou:
                 continue
