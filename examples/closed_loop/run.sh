@@ -15,8 +15,8 @@
 #   LR          fine-tune peak learning rate [lapose train's default]
 #   COORD_WEIGHT  weight of the NOCS loss in the fine-tune (`lapose train --coord-weight`; the exported NOCS
 #               maps are the category proxy's, docs/closed_loop.md) [lapose train's default: the base's own]
-#   ANCHOR      L2-SP weight of the fine-tune (`lapose train --anchor-weight`: pulls the weights toward BASE's,
-#               so it forgets less) [0: off]
+#   ANCHOR      L2-SP weight of the fine-tune (`lapose train --anchor-weight`: pulls the weights toward BASE's;
+#               measured in docs/closed_loop.md, it did not reduce forgetting there) [0: off]
 #   TRAIN_SEED  the fine-tune's `lapose train --seed` [0]
 #   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
 #   PRECISION   the fine-tune's `lapose train --precision` (auto, fp32, bf16) [auto]

@@ -106,8 +106,9 @@ class TrainConfig:
     #: are frozen.  Empty: train everything.
     train_only: tuple[str, ...] = ()
     #: With ``init``: weight λ of an L2-SP penalty λ·Σ(θ − θ_init)² over the trained parameters
-    #: (Li et al., ICML 2018), added to the total loss.  It keeps a short fine-tune near the model it
-    #: starts from, so that it forgets less of what that model knew.  0: off.
+    #: (Li et al., ICML 2018), added to the total loss: it keeps a fine-tune near the model it starts
+    #: from, a common guard against forgetting (in the closed loop it did not help: docs/closed_loop.md).
+    #: 0: off.
     anchor_weight: float = 0.0
     resume: bool = False
     dino_weights: str | None = None

@@ -118,7 +118,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "is frozen")
     p.add_argument("--anchor-weight", type=float, default=0.0, metavar="LAMBDA",
                    help="with --init: add LAMBDA x the squared distance of the trained weights from --init's to the "
-                        "loss (L2-SP), so a short fine-tune forgets less (default 0: off)")
+                        "loss (L2-SP: keeps a fine-tune near its start; default 0: off)")
     p.add_argument("--snapshot-every", type=int, default=None, metavar="EPOCHS",
                    help="also write OUT/snapshots/step_NNNNNNN.pt every this many epochs (learning curves)")
     p.add_argument("--dino-weights", default=None, help="local DINOv2 weights file (the stream is then frozen)")
