@@ -4,7 +4,7 @@ Everything with a model runs in the installed ``lapose`` command (an add-on pref
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
     lapose train --init BASE --data WORK/samples [--data REPLAY --mix 1:R] --out WORK/train --lr LR
-                 --max-steps N --time-budget-min M --frame-size WxH --precision auto --keep-depth-calibration
+                 --max-steps N --time-budget-min M --frame-size WxH --precision auto
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
                (+ the options of the run whose poses were imported: its manifest.json)
 
@@ -13,7 +13,9 @@ WORK is a fresh ``finetune/<n>/`` folder beside the imported poses.  The fine-tu
 interrupted fine-tune leaves no model file, and the base checkpoint (e.g. the shipped
 ``models/lapose_default.pt``) is only ever read.  The defaults (the whole network, learning rate 2e-4,
 three parts replay to one part corrections, 15 minutes) are the closed loop's best measured recipe
-(docs/closed_loop.md).  The scene changes only after both commands
+(docs/closed_loop.md).  The fine-tuned model is written without the base's depth calibration: its factors
+are per confidence bin, the fine-tune moves the confidences, and the held-out footage did better without
+them on both measured seeds.  The scene changes only after both commands
 finished: the re-run poses are merged into the scene's current poses with :func:`merge_rerun`
 (an instance a person verified or corrected is never replaced) and re-imported.
 """
@@ -162,7 +164,7 @@ class FineTunePlan:
         cmd += ["--out", self.train_out, "--lr", f"{self.lr:g}", "--max-steps", str(self.steps), "--epochs", "100000",
                 "--batch-size", str(self.batch_size), "--frame-size", f"{self.frame_size[0]}x{self.frame_size[1]}",
                 "--warmup-steps", str(max(1, min(20, self.steps // 10))), "--workers", "1",
-                "--precision", "auto", "--keep-depth-calibration", "--no-progress"]
+                "--precision", "auto", "--no-progress"]
         if self.minutes:
             cmd += ["--time-budget-min", f"{self.minutes:g}"]
         if self.threads:

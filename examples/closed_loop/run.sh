@@ -20,6 +20,8 @@
 #   TRAIN_SEED  the fine-tune's `lapose train --seed` [0]
 #   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
 #   PRECISION   the fine-tune's `lapose train --precision` (auto, fp32, bf16) [auto]
+#   DEPTH_FACTORS  BASE's depth calibration in the fine-tuned model: keep (`--keep-depth-calibration`) or drop
+#               (written uncalibrated; measured better after a 15-minute whole-network fine-tune) [keep]
 #   REPLAY      NOCS-layout training root mixed in (the original training data, e.g. /work/data/bench);
 #               empty: a small replay set is rendered by command + seed (REPLAY_IMAGES [64 / 8] images of the
 #               original training data's generator settings: seed 2024, plain look, 320x240; 0: no replay)
@@ -31,7 +33,8 @@
 #   POOL_SIZE   shapes per category the sequences draw from (`lapose data sequence --pool-size`) [0: the whole
 #               test pool, 25 per category]; e.g. 2: the same objects recur across the sequences, as a user's own do
 #   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
-# Best measured full-run recipe (docs/closed_loop.md): REPLAY_MIX=3 LR=2e-4 TIME_MIN=15 STEPS=100000 (the defaults
+# Best measured full-run recipe (docs/closed_loop.md): REPLAY_MIX=3 LR=2e-4 TIME_MIN=15 STEPS=100000
+# DEPTH_FACTORS=drop (the defaults
 # above are older ones, kept so that the documented earlier runs reproduce).
 # The last line is `closed loop: before X% after Y%` (share of held-out instances within 10 deg and 0.2 d).
 # OUT/result.json holds every figure; OUT/train/model.pt is the fine-tuned model.
@@ -55,6 +58,7 @@ COORD_WEIGHT=${COORD_WEIGHT:-}
 ANCHOR=${ANCHOR:-}
 TRAIN_SEED=${TRAIN_SEED:-0}
 PRECISION=${PRECISION:-auto}
+DEPTH_FACTORS=${DEPTH_FACTORS:-keep}
 POOL_SIZE=${POOL_SIZE:-0}
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
@@ -70,6 +74,7 @@ else
 fi
 if [ ! -f "$BASE" ]; then echo "closed loop: error: base model $BASE not found" >&2; exit 2; fi
 case "$PRECISION" in auto|fp32|bf16) ;; *) echo "closed loop: error: PRECISION=$PRECISION is not one of auto, fp32, bf16" >&2; exit 2;; esac
+case "$DEPTH_FACTORS" in keep|drop) ;; *) echo "closed loop: error: DEPTH_FACTORS=$DEPTH_FACTORS is not keep or drop" >&2; exit 2;; esac
 if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
 NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
 if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
@@ -132,8 +137,10 @@ done
 "$PYTHON" bench/closed_loop_labels.py --samples "$OUT/samples" --sequences "$DATA/$CORRECT_SET" \
   --annotations "$OUT/annotations.jsonl" > "$OUT/labels.json"
 
-# 4. Fine-tune from the base model on the exported samples plus replay of the original training data.  A few
-#    minutes of fine-tuning keep the base's depth calibration (lapose calibrate-depth), as the add-on's does.
+# 4. Fine-tune from the base model on the exported samples plus replay of the original training data.
+#    DEPTH_FACTORS=keep carries the base's depth calibration (lapose calibrate-depth) over; drop writes the
+#    fine-tuned model uncalibrated, as the add-on does (the factors are per confidence bin, and the fine-tune
+#    moves the confidences: docs/closed_loop.md).
 REPLAY_ARGS=()
 if [ -z "$REPLAY" ] && [ "$REPLAY_IMAGES" -gt 0 ]; then
   REPLAY="$DATA/replay"
@@ -146,10 +153,11 @@ TRAIN_ONLY_ARGS=(); for m in $TRAIN_ONLY; do TRAIN_ONLY_ARGS+=(--train-only "$m"
 if [ -n "$LR" ]; then TRAIN_ONLY_ARGS+=(--lr "$LR"); fi
 if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"); fi
 if [ -n "$ANCHOR" ]; then TRAIN_ONLY_ARGS+=(--anchor-weight "$ANCHOR"); fi
+if [ "$DEPTH_FACTORS" = keep ]; then TRAIN_ONLY_ARGS+=(--keep-depth-calibration); fi
 log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
   "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
-  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --seed "$TRAIN_SEED" --precision "$PRECISION" --keep-depth-calibration \
+  --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --seed "$TRAIN_SEED" --precision "$PRECISION" \
   --no-progress | tail -n 1 > "$OUT/train.json"
 
 # 5. Held-out footage again, with the fine-tuned model; score both.

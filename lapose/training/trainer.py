@@ -581,7 +581,7 @@ def carried_depth_calibration(config: TrainConfig) -> DepthCalibration | None:
     if not config.keep_depth_calibration:
         logger.warning("%s is depth-calibrated; its factors are not written into this run's checkpoints (they "
                        "belong to those weights): fit them again with lapose calibrate-depth, or pass "
-                       "--keep-depth-calibration for a short fine-tune", config.init)
+                       "--keep-depth-calibration to carry them over", config.init)
         return None
     return calibration
 

@@ -108,8 +108,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="with --init: load the tensors whose name and shape match; new or changed modules (e.g. "
                         "another --size-head) start fresh")
     p.add_argument("--keep-depth-calibration", action="store_true",
-                   help="with --init: keep its depth calibration (lapose calibrate-depth) in this run's checkpoints; "
-                        "right for a short fine-tune (default: dropped, fit it again after training)")
+                   help="with --init: keep its depth calibration (lapose calibrate-depth) in this run's checkpoints "
+                        "(default: dropped, fit it again after training; the factors are per confidence bin, and a "
+                        "fine-tune moves the confidences: docs/training.md)")
     p.add_argument("--size-head", choices=SIZE_HEAD_FEATURES, default=None,
                    help="size head input: both/conv = pooled stream features (paper/official code), geometry = a "
                         "conv net on the NOCS/PnP maps (default: the preset's or the --init checkpoint's)")

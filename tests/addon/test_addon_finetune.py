@@ -288,11 +288,12 @@ def _plan(tmp_path, **changes):
 
 
 def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path):
-    """Whole network, lr 2e-4, replay 3:1, a 15-minute budget (docs/closed_loop.md); minutes=0: steps only."""
+    """Whole network, lr 2e-4, replay 3:1, a 15-minute budget, the base's depth factors not carried over
+    (docs/closed_loop.md); minutes=0: steps only."""
     cmd = _plan(tmp_path).train_command()
     option = lambda name: cmd[cmd.index(name) + 1]  # noqa: E731
     assert option("--lr") == "0.0002" and option("--mix") == "1:3" and option("--time-budget-min") == "15"
-    assert "--train-only" not in cmd
+    assert "--train-only" not in cmd and "--keep-depth-calibration" not in cmd
     steps_only = _plan(tmp_path, minutes=0.0, steps=40).train_command()
     assert "--time-budget-min" not in steps_only and steps_only[steps_only.index("--max-steps") + 1] == "40"
 

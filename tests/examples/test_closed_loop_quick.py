@@ -32,7 +32,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
            "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "3", "STEPS": "2",
            "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny"),
            "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002", "COORD_WEIGHT": "0.05", "ANCHOR": "0.5",
-           "TRAIN_SEED": "3"}
+           "TRAIN_SEED": "3", "DEPTH_FACTORS": "drop"}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -47,6 +47,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     assert train_config["train_only"] == ["pnp_net", "size_head"] and train_config["optim"]["lr"] == 0.002
     assert train_config["loss"]["coord"] == 0.05
     assert train_config["anchor_weight"] == 0.5 and train_config["seed"] == 3
+    assert train_config["keep_depth_calibration"] is False     # DEPTH_FACTORS=drop
     assert result["before"]["true_instances"] == result["after"]["true_instances"] >= 1
     # Corrections only in the first half (frame 0); the held-out second half (frame 1) is what is scored.
     assert all(c["frame"] == 0 for n in notes for c in n["corrected"])
@@ -77,15 +78,17 @@ def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var
     assert not out.exists() and not (tmp_path / "data").exists()
 
 
-def test_an_unknown_precision_is_refused_before_any_work(tmp_path):
+@pytest.mark.parametrize("var, value, message", [("PRECISION", "fp16", "PRECISION=fp16 is not one of auto, fp32, bf16"),
+                                                 ("DEPTH_FACTORS", "kept", "DEPTH_FACTORS=kept is not keep or drop")])
+def test_an_unknown_choice_is_refused_before_any_work(tmp_path, var, value, message):
     base = tmp_path / "base.pt"
     base.write_bytes(b"only checked for existence before the settings")
     out = tmp_path / "loop"
     env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
-           "LOOP_DATA": str(tmp_path / "data"), "PRECISION": "fp16"}
+           "LOOP_DATA": str(tmp_path / "data"), var: value}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and "PRECISION=fp16 is not one of auto, fp32, bf16" in proc.stderr, proc.stderr
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
     assert not out.exists() and not (tmp_path / "data").exists()
 
 
