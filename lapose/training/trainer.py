@@ -94,8 +94,9 @@ class TrainConfig:
     #: e.g. a new size head); the rest keep their fresh initialisation and are logged.
     init_partial: bool = False
     #: With ``init``: write ``init``'s depth calibration (:mod:`lapose.model.calibration`) into this
-    #: run's checkpoints.  Right for a short fine-tune; a long run changes the depth the factors
-    #: correct, so by default they are dropped (with a warning) and fitted again afterwards.
+    #: run's checkpoints.  Off by default: the factors are per confidence bin and any training moves
+    #: the confidences (even a 15-minute fine-tune: docs/closed_loop.md), so they are dropped (with a
+    #: warning) and fitted again afterwards.
     keep_depth_calibration: bool = False
     #: Override of the preset's (or the init checkpoint's) ``size_head_features``.
     size_head: str | None = None
