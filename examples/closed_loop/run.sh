@@ -17,6 +17,8 @@
 #               maps are the category proxy's, docs/closed_loop.md) [lapose train's default: the base's own]
 #   ANCHOR      L2-SP weight of the fine-tune (`lapose train --anchor-weight`: pulls the weights toward BASE's;
 #               measured in docs/closed_loop.md, it did not reduce forgetting there) [0: off]
+#   EMA         decay of the fine-tune's weight average (`lapose train --ema-decay`, 0 < EMA < 1; model.pt is then
+#               the average) [empty: off]
 #   TRAIN_SEED  the fine-tune's `lapose train --seed` [0]
 #   TRAIN_ONLY  network modules the fine-tune trains, space-separated (`lapose train --train-only`); empty: all []
 #   PRECISION   the fine-tune's `lapose train --precision` (auto, fp32, bf16) [auto]
@@ -55,6 +57,7 @@ TRAIN_ONLY=${TRAIN_ONLY:-}
 LR=${LR:-}
 COORD_WEIGHT=${COORD_WEIGHT:-}
 ANCHOR=${ANCHOR:-}
+EMA=${EMA:-}
 TRAIN_SEED=${TRAIN_SEED:-0}
 PRECISION=${PRECISION:-auto}
 DEPTH_FACTORS=${DEPTH_FACTORS:-keep}
@@ -87,6 +90,9 @@ for var in LR COORD_WEIGHT ANCHOR; do
     echo "closed loop: error: $var=${!var} is not a number >= 0 (e.g. $var=0.05)" >&2; exit 2
   fi
 done
+if [ -n "$EMA" ] && ! { [[ "$EMA" =~ $NUMBER ]] && awk -v b="$EMA" 'BEGIN { exit !(b > 0 && b < 1) }'; }; then
+  echo "closed loop: error: EMA=$EMA is not a number between 0 and 1 (e.g. EMA=0.995)" >&2; exit 2
+fi
 mkdir -p "$OUT" "$DATA"
 log() { echo "[$(date +%H:%M:%S)] $*"; }
 
@@ -152,6 +158,7 @@ TRAIN_ONLY_ARGS=(); for m in $TRAIN_ONLY; do TRAIN_ONLY_ARGS+=(--train-only "$m"
 if [ -n "$LR" ]; then TRAIN_ONLY_ARGS+=(--lr "$LR"); fi
 if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"); fi
 if [ -n "$ANCHOR" ]; then TRAIN_ONLY_ARGS+=(--anchor-weight "$ANCHOR"); fi
+if [ -n "$EMA" ]; then TRAIN_ONLY_ARGS+=(--ema-decay "$EMA"); fi
 if [ "$DEPTH_FACTORS" = keep ]; then TRAIN_ONLY_ARGS+=(--keep-depth-calibration); fi
 log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \

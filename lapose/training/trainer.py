@@ -12,7 +12,8 @@ Optimisation follows the official code (docs/training.md):
 A run folder holds ``train_config.json``, ``log.csv`` (one row per step, every loss term),
 ``last.pt`` (the full training state after each finished epoch: ``--resume`` continues from it
 after a kill) and, at the end, ``model.pt`` (a :mod:`lapose.model.checkpoint` pose checkpoint
-that ``lapose eval`` and ``lapose run`` load) or ``scale.pt`` for the scale net.
+that ``lapose eval`` and ``lapose run`` load) or ``scale.pt`` for the scale net; with ``ema_decay``
+they hold the weight average, not the last weights.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from typing import Callable
 import numpy as np
 import torch
 from timm.optim import Lookahead, RAdam
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
@@ -111,6 +113,11 @@ class TrainConfig:
     #: from, a common guard against forgetting (in the closed loop it did not help: docs/closed_loop.md).
     #: 0: off.
     anchor_weight: float = 0.0
+    #: Decay β of an exponential moving average of the weights, θ̄ ← β·θ̄ + (1 − β)·θ after every step
+    #: (Polyak averaging, :mod:`torch.optim.swa_utils`; BatchNorm statistics are averaged too).  The
+    #: average, not the last weights, is written as ``model.pt`` and as the snapshots.  β in (0, 1): the
+    #: average spans roughly the last 1 / (1 − β) steps (0.995: 200).  None: off.
+    ema_decay: float | None = None
     resume: bool = False
     dino_weights: str | None = None
     conv_weights: str | None = None
@@ -148,6 +155,10 @@ class TrainConfig:
             raise ValueError(f"anchor_weight (--anchor-weight) must be a finite number >= 0, got {self.anchor_weight!r}")
         if self.anchor_weight > 0 and not self.init:
             raise ValueError("anchor_weight (--anchor-weight) needs init (--init): the weights to stay near")
+        if self.ema_decay is not None and not (isinstance(self.ema_decay, (int, float))
+                                               and math.isfinite(self.ema_decay) and 0 < self.ema_decay < 1):
+            raise ValueError(f"ema_decay (--ema-decay) must be a number between 0 and 1 (exclusive, e.g. 0.995), "
+                             f"got {self.ema_decay!r}")
         if self.snapshot_every is not None and self.snapshot_every < 1:
             raise ValueError(f"snapshot_every (--snapshot-every) must be >= 1 epoch, got {self.snapshot_every}")
         seen = set()
@@ -369,7 +380,14 @@ class _Run:
         #: ``--resume`` restores later weights in :meth:`run`, so a resumed run keeps the same anchor.
         self.anchor = [p.detach().clone() for p in self.params] if config.anchor_weight > 0 else None
         self.optimizer = build_optimizer(self.params, config.optim)
+        #: The weight average (``ema_decay``), or None.  Its first update copies the weights after step 1.
+        self.ema = (AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
+                    if config.ema_decay is not None else None)
         self._loader = None
+
+    def averaged(self) -> torch.nn.Module:
+        """The network to write: the weight average with ``ema_decay``, else the trained network itself."""
+        return self.ema.module if self.ema is not None else self.net
 
     def _sampler(self, samples_per_epoch: int) -> MixedSampler:
         """The epoch sampler of the current dataset: the sources' mix, and the category weights if any."""
@@ -407,10 +425,13 @@ class _Run:
         return self._loader
 
     def state(self, epoch_done: int, step: int) -> dict:
-        return {"kind": self.kind, "epoch_done": epoch_done, "step": step,
-                "model": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
-                "optimizer": self.optimizer.state_dict(), "train_config": json.dumps(self.config.to_dict()),
-                "torch_rng": torch.get_rng_state()}
+        state = {"kind": self.kind, "epoch_done": epoch_done, "step": step,
+                 "model": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+                 "optimizer": self.optimizer.state_dict(), "train_config": json.dumps(self.config.to_dict()),
+                 "torch_rng": torch.get_rng_state()}
+        if self.ema is not None:
+            state["ema"] = {k: v.detach().cpu() for k, v in self.ema.state_dict().items()}
+        return state
 
     def _resume_or_start(self, last: Path) -> tuple[int, int]:
         """(first epoch, first step): restored from ``last`` with ``--resume``, else (0, 0) from the seed.
@@ -425,8 +446,16 @@ class _Run:
                                       "choose another --out")
             return 0, 0
         state = read_training_state(last, self.kind, {"model", "optimizer", "torch_rng", "epoch_done", "step"})
+        recorded = json.loads(state.get("train_config") or "{}").get("ema_decay")
+        if recorded != cfg.ema_decay or (self.ema is not None and "ema" not in state):
+            def said(decay):
+                return "without --ema-decay" if decay is None else f"with --ema-decay {decay}"
+            raise ValueError(f"--resume: {last} was written {said(recorded)}; this run asks {said(cfg.ema_decay)}: "
+                             "resume it with the setting it started with, or choose another --out")
         self.net.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
         torch.set_rng_state(state["torch_rng"])
         logger.info("resuming %s after epoch %d (step %d)", self.out, int(state["epoch_done"]), int(state["step"]))
         return int(state["epoch_done"]), int(state["step"])
@@ -440,6 +469,8 @@ class _Run:
         fields = ["step", "epoch", "lr", *self.terms, "samples_per_s"]
         log = CsvLog(self.out / "log.csv", fields, keep_until_step=step if cfg.resume else None)
         self.net.to(self.device).train()
+        if self.ema is not None:
+            self.ema.to(self.device)
         first, latest, init_losses = {}, {}, {}
         t0, seen = time.perf_counter(), 0
         epoch, start_step = start_epoch, step
@@ -471,6 +502,8 @@ class _Run:
                     if cfg.optim.gradient_centralisation:
                         centralise_gradients(self.params)
                     self.optimizer.step()
+                    if self.ema is not None:
+                        self.ema.update_parameters(self.net)
                     now = time.perf_counter()
                     n = int(batch["cat_index"].shape[0])
                     seen += n
@@ -617,13 +650,13 @@ def train(config: TrainConfig) -> TrainResult:
     def snapshot(path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         # save_checkpoint copies the weights to the CPU itself; the model stays on its device.
-        save_checkpoint(path, model, extra=_provenance(config, run), depth_calibration=calibration)
+        save_checkpoint(path, run.averaged(), extra=_provenance(config, run), depth_calibration=calibration)
 
     run.save_snapshot = snapshot
 
     def final() -> str:
         path = str(Path(config.out) / "model.pt")
-        save_checkpoint(path, model.cpu(), extra=_provenance(config, run), depth_calibration=calibration)
+        save_checkpoint(path, run.averaged().cpu(), extra=_provenance(config, run), depth_calibration=calibration)
         return path
 
     result = run.run(final)
@@ -645,7 +678,7 @@ def train_scale(config: TrainConfig, image_size: int | None = None) -> TrainResu
 
     def final() -> str:
         path = str(Path(config.out) / "scale.pt")
-        save_scale_checkpoint(path, net.cpu(), extra=_provenance(config, run))
+        save_scale_checkpoint(path, run.averaged().cpu(), extra=_provenance(config, run))
         return path
 
     result = run.run(final)

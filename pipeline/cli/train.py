@@ -120,6 +120,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--anchor-weight", type=float, default=0.0, metavar="LAMBDA",
                    help="with --init: add LAMBDA x the squared distance of the trained weights from --init's to the "
                         "loss (L2-SP: keeps a fine-tune near its start; default 0: off)")
+    p.add_argument("--ema-decay", type=float, default=None, metavar="BETA",
+                   help="also average the weights (exponential moving average with decay BETA after every step, "
+                        "0 < BETA < 1; 0.995 spans about the last 200 steps) and write the average as OUT/model.pt "
+                        "(default: off, the last weights)")
     p.add_argument("--snapshot-every", type=int, default=None, metavar="EPOCHS",
                    help="also write OUT/snapshots/step_NNNNNNN.pt every this many epochs (learning curves)")
     p.add_argument("--dino-weights", default=None, help="local DINOv2 weights file (the stream is then frozen)")
@@ -161,6 +165,7 @@ def _config(args):
                        keep_depth_calibration=getattr(args, "keep_depth_calibration", False),
                        snapshot_every=getattr(args, "snapshot_every", None),
                        anchor_weight=getattr(args, "anchor_weight", 0.0),
+                       ema_decay=getattr(args, "ema_decay", None),
                        train_only=tuple(getattr(args, "train_only", None) or ()))
 
 

@@ -32,7 +32,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
            "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "3", "STEPS": "2",
            "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny"),
            "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002", "COORD_WEIGHT": "0.05", "ANCHOR": "0.5",
-           "TRAIN_SEED": "3", "DEPTH_FACTORS": "drop"}
+           "TRAIN_SEED": "3", "DEPTH_FACTORS": "drop", "EMA": "0.9"}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -48,6 +48,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     assert train_config["loss"]["coord"] == 0.05
     assert train_config["anchor_weight"] == 0.5 and train_config["seed"] == 3
     assert train_config["keep_depth_calibration"] is False     # DEPTH_FACTORS=drop
+    assert train_config["ema_decay"] == 0.9
     assert result["before"]["true_instances"] == result["after"]["true_instances"] >= 1
     # Corrections only in the first half (frame 0); the held-out second half (frame 1) is what is scored.
     assert all(c["frame"] == 0 for n in notes for c in n["corrected"])
@@ -79,7 +80,10 @@ def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var
 
 
 @pytest.mark.parametrize("var, value, message", [("PRECISION", "fp16", "PRECISION=fp16 is not one of auto, fp32, bf16"),
-                                                 ("DEPTH_FACTORS", "kept", "DEPTH_FACTORS=kept is not keep or drop")])
+                                                 ("DEPTH_FACTORS", "kept", "DEPTH_FACTORS=kept is not keep or drop"),
+                                                 ("EMA", "1", "EMA=1 is not a number between 0 and 1"),
+                                                 ("EMA", "0", "EMA=0 is not a number between 0 and 1"),
+                                                 ("EMA", "slow", "EMA=slow is not a number between 0 and 1")])
 def test_an_unknown_choice_is_refused_before_any_work(tmp_path, var, value, message):
     base = tmp_path / "base.pt"
     base.write_bytes(b"only checked for existence before the settings")

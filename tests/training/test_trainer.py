@@ -296,3 +296,46 @@ def test_a_bad_anchor_weight_is_refused(tmp_path, changes, message):
         _config(tmp_path / "x", **changes)
     with pytest.raises(ValueError, match=message):
         _config(tmp_path / "x", **changes)
+
+
+def _float_state(path) -> dict:
+    return {k: v.float() for k, v in load_checkpoint(path).model.state_dict().items() if v.dtype.is_floating_point}
+
+
+def test_ema_writes_the_weight_average_and_leaves_the_training_unchanged(tmp_path):
+    """ema_decay β: model.pt is β·θ1 + (1 − β)·θ2 after two steps (the average starts at the weights
+    after step 1), while the trained weights in last.pt are those of the same run without it."""
+    one = train(_config(tmp_path / "one", epochs=1, max_steps=1))          # θ1: the same first step
+    free = train(_config(tmp_path / "free", epochs=1))                     # θ2 (2 steps of 4)
+    ema = train(_config(tmp_path / "ema", epochs=1, ema_decay=0.25))
+    assert free.steps == ema.steps == 2
+    theta1, theta2, averaged = _float_state(one.final), _float_state(free.final), _float_state(ema.final)
+    moved = [k for k in theta1 if "running" not in k and not torch.allclose(theta1[k], theta2[k], atol=1e-7)]
+    assert moved                                                           # the second step changed weights
+    for key in theta1:
+        assert torch.allclose(averaged[key], 0.25 * theta1[key] + 0.75 * theta2[key], atol=1e-6), key
+    trained = torch.load(tmp_path / "ema" / "last.pt", map_location="cpu", weights_only=True)["model"]
+    for key, value in theta2.items():
+        assert torch.allclose(trained[key].float(), value, atol=1e-6), key
+    assert json.loads((tmp_path / "ema" / "train_config.json").read_text())["ema_decay"] == 0.25
+
+
+def test_an_ema_run_resumes_identically_and_refuses_another_setting(tmp_path, monkeypatch):
+    ref = train(_config(tmp_path / "ref", epochs=3, ema_decay=0.6))
+    _kill_after_first_epoch(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(tmp_path / "killed", epochs=3, ema_decay=0.6))
+    monkeypatch.undo()
+    for other, said in ((None, "without --ema-decay"), (0.9, "with --ema-decay 0.9")):
+        with pytest.raises(ValueError, match=f"written with --ema-decay 0.6; this run asks {said}"):
+            train(_config(tmp_path / "killed", epochs=3, ema_decay=other, resume=True))
+    resumed = train(_config(tmp_path / "killed", epochs=3, ema_decay=0.6, resume=True))
+    expected, again = _float_state(ref.final), _float_state(resumed.final)
+    for key, value in expected.items():
+        assert torch.allclose(value, again[key], atol=1e-6), key
+
+
+@pytest.mark.parametrize("decay", [0, 1, 1.5, -0.1, float("nan")])
+def test_a_bad_ema_decay_is_refused(tmp_path, decay):
+    with pytest.raises(ValueError, match=r"ema_decay \(--ema-decay\) must be a number between 0 and 1"):
+        _config(tmp_path / "x", ema_decay=decay)

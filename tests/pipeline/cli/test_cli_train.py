@@ -69,6 +69,8 @@ def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, comm
     (["--anchor-weight", "1"], "--anchor-weight.*needs init"),
     (["--anchor-weight", "-1", "--init", "x.pt"], "--anchor-weight.*finite number >= 0, got -1"),
     (["--anchor-weight", "strong"], "--anchor-weight.*invalid float value"),
+    (["--ema-decay", "1"], "--ema-decay.*between 0 and 1.*got 1.0"),
+    (["--ema-decay", "slow"], "--ema-decay.*invalid float value"),
 ])
 def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
     import re
