@@ -12,8 +12,8 @@ WORK is a fresh ``finetune/<n>/`` folder beside the imported poses.  The fine-tu
 ``WORK/train/model.pt``, written atomically by the trainer at the end of training: an
 interrupted fine-tune leaves no model file, and the base checkpoint (e.g. the shipped
 ``models/lapose_default.pt``) is only ever read.  The defaults (the whole network, learning rate 2e-4,
-three parts replay to one part corrections, 15 minutes) are the closed loop's best measured recipe
-(docs/closed_loop.md).  The fine-tuned model is written without the base's depth calibration: its factors
+three parts replay to one part corrections, 15 minutes, the weight average with decay 0.995 written
+as the model) are the closed loop's best measured recipe (docs/closed_loop.md).  The fine-tuned model is written without the base's depth calibration: its factors
 are per confidence bin, the fine-tune moves the confidences, and the held-out footage did better without
 them on both measured seeds.  The scene changes only after both commands
 finished: the re-run poses are merged into the scene's current poses with :func:`merge_rerun`
@@ -120,6 +120,10 @@ class FineTunePlan:
     #: Wall-clock budget of the training in minutes (``--time-budget-min``: the schedule is fitted so
     #: that it ends within it); 0: no budget, ``steps`` alone decides.
     minutes: float = 15.0
+    #: Decay of the weight average written as the model (``lapose train --ema-decay``); 0: the last
+    #: weights.  On six paired closed-loop runs the average did at least as well on held-out footage
+    #: (+2.5 of 288 instances on average) and forgot less (+0.9 points of test 10° mAP).
+    ema_decay: float = 0.995
     #: The base checkpoint's model preset (``lapose train --preset``; the shipped model is "small").
     preset: str = "small"
     batch_size: int = 16
@@ -133,6 +137,8 @@ class FineTunePlan:
             raise FineTuneError(f"fine-tune learning rate must be a finite number > 0, got {self.lr}")
         if not (math.isfinite(self.minutes) and self.minutes >= 0):
             raise FineTuneError(f"fine-tune minutes must be a finite number >= 0 (0: no time budget), got {self.minutes}")
+        if not (math.isfinite(self.ema_decay) and 0 <= self.ema_decay < 1):
+            raise FineTuneError(f"weight-average decay must be a number >= 0 and < 1 (0: off), got {self.ema_decay}")
         if not (math.isfinite(self.replay_weight) and self.replay_weight > 0):
             raise FineTuneError(f"replay share must be a finite number > 0, got {self.replay_weight}")
         base = Path(self.base_checkpoint)
@@ -167,6 +173,8 @@ class FineTunePlan:
                 "--precision", "auto", "--no-progress"]
         if self.minutes:
             cmd += ["--time-budget-min", f"{self.minutes:g}"]
+        if self.ema_decay:
+            cmd += ["--ema-decay", f"{self.ema_decay:g}"]
         if self.threads:
             cmd += ["--threads", str(self.threads)]
         return cmd
