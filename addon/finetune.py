@@ -13,11 +13,12 @@ WORK is a fresh ``finetune/<n>/`` folder beside the imported poses.  The fine-tu
 interrupted fine-tune leaves no model file, and the base checkpoint (e.g. the shipped
 ``models/lapose_default.pt``) is only ever read.  The defaults (the whole network, learning rate 2e-4,
 three parts replay to one part corrections, 15 minutes, the weight average with decay 0.995 written
-as the model) are the closed loop's best measured recipe (docs/closed_loop.md).  The fine-tuned model is written without the base's depth calibration: its factors
-are per confidence bin, the fine-tune moves the confidences, and the held-out footage did better without
-them on both measured seeds.  The scene changes only after both commands
-finished: the re-run poses are merged into the scene's current poses with :func:`merge_rerun`
-(an instance a person verified or corrected is never replaced) and re-imported.
+as the model) are the closed loop's best measured recipe (docs/closed_loop.md).  The fine-tuned model
+is written without the base's depth calibration: its factors are per confidence bin, the fine-tune
+moves the confidences, and the held-out footage did better without them on both measured seeds.
+The scene changes only after both commands finished: the re-run poses are merged into the scene's
+current poses with :func:`merge_rerun` (an instance a person verified or corrected is never replaced)
+and re-imported.
 """
 from __future__ import annotations
 
