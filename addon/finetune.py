@@ -4,7 +4,8 @@ Everything with a model runs in the installed ``lapose`` command (an add-on pref
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
     lapose train --init BASE --data WORK/samples [--data REPLAY --mix 1:R] --out WORK/train --lr LR
-                 --max-steps N --time-budget-min M --frame-size WxH --precision auto
+                 --max-steps N --time-budget-min M --samples-per-epoch 160 --ema-decay 0.995 --frame-size WxH
+                 --precision auto
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
                (+ the options of the run whose poses were imported: its manifest.json)
 
@@ -168,8 +169,12 @@ class FineTunePlan:
         cmd = [self.lapose, "train", "--preset", self.preset, "--init", self.base_checkpoint, "--data", self.samples]
         if self.replay:
             cmd += ["--data", self.replay, "--mix", f"1:{self.replay_weight:g}"]
+        # Epochs of 10 batches, as in the measured recipe (examples/closed_loop/run.sh): the trainer re-fits
+        # its schedule to --time-budget-min after each epoch, and one epoch of all replay instances
+        # (750 batches of 16 with the 4,000-image training split) could outlast the budget on a slow machine.
         cmd += ["--out", self.train_out, "--lr", f"{self.lr:g}", "--max-steps", str(self.steps), "--epochs", "100000",
-                "--batch-size", str(self.batch_size), "--frame-size", f"{self.frame_size[0]}x{self.frame_size[1]}",
+                "--samples-per-epoch", str(10 * self.batch_size), "--batch-size", str(self.batch_size),
+                "--frame-size", f"{self.frame_size[0]}x{self.frame_size[1]}",
                 "--warmup-steps", str(max(1, min(20, self.steps // 10))), "--workers", "1",
                 "--precision", "auto", "--no-progress"]
         if self.minutes:

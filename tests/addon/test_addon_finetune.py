@@ -295,6 +295,7 @@ def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path)
     assert option("--lr") == "0.0002" and option("--mix") == "1:3" and option("--time-budget-min") == "15"
     assert "--train-only" not in cmd and "--keep-depth-calibration" not in cmd
     assert option("--ema-decay") == "0.995"
+    assert option("--samples-per-epoch") == "160"      # epochs of 10 batches: the budget is re-fitted often
     assert "--ema-decay" not in _plan(tmp_path, ema_decay=0.0).train_command()
     steps_only = _plan(tmp_path, minutes=0.0, steps=40).train_command()
     assert "--time-budget-min" not in steps_only and steps_only[steps_only.index("--max-steps") + 1] == "40"
