@@ -123,8 +123,8 @@ class FineTunePlan:
     #: that it ends within it); 0: no budget, ``steps`` alone decides.
     minutes: float = 15.0
     #: Decay of the weight average written as the model (``lapose train --ema-decay``); 0: the last
-    #: weights.  On six paired closed-loop runs the average did at least as well on held-out footage
-    #: (+2.5 of 288 instances on average) and forgot less (+0.9 points of test 10° mAP).
+    #: weights.  Over ten paired closed-loop runs at 0.995 the average was ahead on held-out footage by
+    #: +1.2 of 288 instances on average (behind on 3 of them) and never forgot more (docs/closed_loop.md).
     ema_decay: float = 0.995
     #: The base checkpoint's model preset (``lapose train --preset``; the shipped model is "small").
     preset: str = "small"
