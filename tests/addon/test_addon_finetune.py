@@ -305,6 +305,7 @@ def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path)
     (dict(lr=0.0), "learning rate must be a finite number > 0, got 0.0"),
     (dict(ema_decay=1.0), "weight-average decay must be a number >= 0 and < 1 \\(0: off\\), got 1.0"),
     (dict(ema_decay=float("nan")), "weight-average decay must be a number >= 0 and < 1"),
+    (dict(ema_decay=-0.1), "weight-average decay must be a number >= 0 and < 1 \\(0: off\\), got -0.1"),
     (dict(lr=float("nan")), "learning rate must be a finite number > 0"),
     (dict(minutes=-1.0), "minutes must be a finite number >= 0"),
     (dict(minutes=float("inf")), "minutes must be a finite number >= 0"),
