@@ -1,6 +1,7 @@
 """Score `lapose run` outputs on generated sequences against the generator's labels (pooled over sequences).
 
     python bench/closed_loop_score.py RUN_DIR:SEQUENCE_DIR [RUN_DIR:SEQUENCE_DIR ...] [--label NAME]
+    python bench/closed_loop_score.py RUN_DIR:SEQUENCE_DIR ... --per-object   # + hits and misses per object
     python bench/closed_loop_score.py --report OUT      # a run of examples/closed_loop/run.sh
 
 Each RUN_DIR holds the ``poses.jsonl`` of ``lapose run SEQUENCE_DIR``; SEQUENCE_DIR is a
@@ -9,7 +10,9 @@ are the project's (:mod:`pipeline.run.accuracy`: same category, best 2D box over
 y-axis angle for symmetric objects).  The scorer reads only the written poses and the
 generator's labels, never the model.  Prints one JSON object: instances, share within 10° and
 0.2·d (of the true instances: a missed object counts as a miss), and median rotation (deg) and
-translation (cm) errors of the matched ones.
+translation (cm) errors of the matched ones.  ``--per-object`` adds, per ground-truth object, the
+hits and what the other instances miss on (rotation, translation, both, unmatched), with the
+median signed depth error along the viewing ray (:func:`pipeline.run.accuracy.miss_breakdown`).
 """
 from __future__ import annotations
 
@@ -23,39 +26,43 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from lapose.formats import nocs_dataset as nd  # noqa: E402
 from lapose.formats.poses import read_poses  # noqa: E402
-from pipeline.run.accuracy import pose_errors  # noqa: E402
+from pipeline.run.accuracy import miss_breakdown, pose_errors, true_objects  # noqa: E402
 from pipeline.run.inputs import list_frames  # noqa: E402
 
 
-def score_runs(pairs: list[tuple[str, str]], frames: tuple[int, int] | None = None) -> dict:
+def score_runs(pairs: list[tuple[str, str]], frames: tuple[int, int] | None = None,
+               per_object: bool = False) -> dict:
     """Pooled errors of every (run folder, sequence folder) pair (see the module docstring); only frames
-    ``frames[0]..frames[1]`` (inclusive) when given."""
+    ``frames[0]..frames[1]`` (inclusive) when given; with ``per_object``, a 'per_object' breakdown too."""
     keep = (lambda index: True) if frames is None else (lambda index: frames[0] <= index <= frames[1])
-    rot, t_cm, t_norm = [], [], []
-    truth = predicted = 0
+    pooled = {"rot_deg": [], "t_cm": [], "t_norm": [], "t_along_norm": [], "object": [], "category": []}
+    truth: dict[str, int] = {}
+    predicted = 0
     for run, seq in pairs:
         poses = Path(run) / "poses.jsonl"
         if not poses.is_file():
             raise FileNotFoundError(f"{poses} not found: run `lapose run {seq} --out {run}` first")
         refs = [ref for ref in list_frames(str(seq)) if keep(ref.index)]
         errors = pose_errors(read_poses(poses), refs)
-        rot += list(errors["rot_deg"])
-        t_cm += list(errors["t_cm"])
-        t_norm += list(errors["t_norm"])
+        for key in pooled:
+            pooled[key] += list(errors[key])
         predicted += errors["predicted"]
-        for prefix in nd.read_list(nd.list_file(seq, "test")):
-            if not keep(int(Path(prefix).name)):
-                continue
-            truth += len(nd.read_label(nd.image_files(str(Path(seq) / prefix))["label"])["class_ids"])
-    rot, t_norm = np.asarray(rot), np.asarray(t_norm)
+        for name, count in true_objects(refs).items():
+            truth[name] = truth.get(name, 0) + count
+    errors = {key: (values if key in ("object", "category") else np.asarray(values, np.float64))
+              for key, values in pooled.items()}
+    rot, t_cm, t_norm = errors["rot_deg"], errors["t_cm"], errors["t_norm"]
+    n_true = sum(truth.values())
     hits = int(np.sum((rot <= 10.0) & (t_norm <= 0.2)))
-    return {"sequences": len(pairs), "true_instances": truth, "matched": len(rot), "predicted": predicted,
-            "within_10deg_0.2d": hits / truth if truth else float("nan"),
-            "median_rot_deg": float(np.median(rot)) if len(rot) else float("nan"),
-            "median_t_cm": float(np.median(t_cm)) if len(t_cm) else float("nan"),
-            "median_t_norm": float(np.median(t_norm)) if len(t_norm) else float("nan")}
+    result = {"sequences": len(pairs), "true_instances": n_true, "matched": len(rot), "predicted": predicted,
+              "within_10deg_0.2d": hits / n_true if n_true else float("nan"),
+              "median_rot_deg": float(np.median(rot)) if len(rot) else float("nan"),
+              "median_t_cm": float(np.median(t_cm)) if len(t_cm) else float("nan"),
+              "median_t_norm": float(np.median(t_norm)) if len(t_norm) else float("nan")}
+    if per_object:
+        result["per_object"] = miss_breakdown({**errors, "matched": len(rot), "predicted": predicted}, truth)
+    return result
 
 
 def report(out: str) -> dict:
@@ -84,6 +91,8 @@ def main(argv=None) -> int:
     p.add_argument("pairs", nargs="*", metavar="RUN_DIR:SEQUENCE_DIR")
     p.add_argument("--label", default="", help="a name printed with the figures")
     p.add_argument("--frames", default="", metavar="A-B", help="score only frames A..B of each sequence")
+    p.add_argument("--per-object", action="store_true",
+                   help="add each ground-truth object's hits and misses (rotation, translation, both, unmatched)")
     p.add_argument("--report", metavar="OUT", default=None,
                    help="instead: summarise the run.sh run in OUT (writes OUT/result.json)")
     args = p.parse_args(argv)
@@ -99,7 +108,7 @@ def main(argv=None) -> int:
             p.error(f"{text!r}: expected RUN_DIR:SEQUENCE_DIR")
         pairs.append((run, seq))
     frames = tuple(int(v) for v in args.frames.split("-", 1)) if args.frames else None
-    result = score_runs(pairs, frames)
+    result = score_runs(pairs, frames, per_object=args.per_object)
     if args.label:
         result = {"label": args.label, **result}
     print(json.dumps(result))
