@@ -4,7 +4,7 @@ Everything with a model runs in the installed ``lapose`` command (an add-on pref
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
     lapose train --init BASE --data WORK/samples [--data REPLAY --mix 1:R] --out WORK/train --lr LR
-                 --max-steps N --time-budget-min M --samples-per-epoch 160 --ema-decay 0.995 --frame-size WxH
+                 --max-steps N --time-budget-min M --samples-per-epoch 160 --ema-decay 0.998 --frame-size WxH
                  --precision auto
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
                (+ the options of the run whose poses were imported: its manifest.json)
@@ -13,7 +13,7 @@ WORK is a fresh ``finetune/<n>/`` folder beside the imported poses.  The fine-tu
 ``WORK/train/model.pt``, written atomically by the trainer at the end of training: an
 interrupted fine-tune leaves no model file, and the base checkpoint (e.g. the shipped
 ``models/lapose_default.pt``) is only ever read.  The defaults (the whole network, learning rate 2e-4,
-three parts replay to one part corrections, 15 minutes, the weight average with decay 0.995 written
+three parts replay to one part corrections, 15 minutes, the weight average with decay 0.998 written
 as the model) are the closed loop's best measured recipe (docs/closed_loop.md).  The fine-tuned model
 is written without the base's depth calibration: its factors are per confidence bin, the fine-tune
 moves the confidences, and the held-out footage did better without them on both measured seeds.
@@ -123,9 +123,10 @@ class FineTunePlan:
     #: that it ends within it); 0: no budget, ``steps`` alone decides.
     minutes: float = 15.0
     #: Decay of the weight average written as the model (``lapose train --ema-decay``); 0: the last
-    #: weights.  Over ten paired closed-loop runs at 0.995 the average was ahead on held-out footage by
-    #: +1.2 of 288 instances on average (behind on 3 of them) and never forgot more (docs/closed_loop.md).
-    ema_decay: float = 0.995
+    #: weights.  0.998 (about the last 500 steps) beat 0.995 side by side on eight seeds by +3.3 of 288
+    #: held-out instances per frame and +7.8 in the fused run, and forgot less on every seed; it was
+    #: adopted by a rule written before its confirmation runs (docs/closed_loop.md, seventeenth session).
+    ema_decay: float = 0.998
     #: The base checkpoint's model preset (``lapose train --preset``; the shipped model is "small").
     preset: str = "small"
     batch_size: int = 16

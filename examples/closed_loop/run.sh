@@ -35,7 +35,7 @@
 #   POOL_SIZE   shapes per category the sequences draw from (`lapose data sequence --pool-size`) [0: the whole
 #               test pool, 25 per category]; e.g. 2: the same objects recur across the sequences, as a user's own do
 #   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
-# Best measured full-run recipe (docs/closed_loop.md): REPLAY_MIX=3 LR=2e-4 TIME_MIN=15 STEPS=100000 DEPTH_FACTORS=drop EMA=0.995
+# Best measured full-run recipe (docs/closed_loop.md): REPLAY_MIX=3 LR=2e-4 TIME_MIN=15 STEPS=100000 DEPTH_FACTORS=drop EMA=0.998
 # (the defaults above are older ones, kept so that the documented earlier runs reproduce).
 # The last line is `closed loop: before X% after Y%` (share of held-out instances within 10 deg and 0.2 d).
 # OUT/result.json holds every figure; OUT/train/model.pt is the fine-tuned model.

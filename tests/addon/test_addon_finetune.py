@@ -288,13 +288,13 @@ def _plan(tmp_path, **changes):
 
 
 def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path):
-    """Whole network, lr 2e-4, replay 3:1, a 15-minute budget, the weight average (decay 0.995), the base's
+    """Whole network, lr 2e-4, replay 3:1, a 15-minute budget, the weight average (decay 0.998), the base's
     depth factors not carried over (docs/closed_loop.md); minutes=0: steps only; ema_decay=0: last weights."""
     cmd = _plan(tmp_path).train_command()
     option = lambda name: cmd[cmd.index(name) + 1]  # noqa: E731
     assert option("--lr") == "0.0002" and option("--mix") == "1:3" and option("--time-budget-min") == "15"
     assert "--train-only" not in cmd and "--keep-depth-calibration" not in cmd
-    assert option("--ema-decay") == "0.995"
+    assert option("--ema-decay") == "0.998"
     assert option("--samples-per-epoch") == "160"      # epochs of 10 batches: the budget is re-fitted often
     assert "--ema-decay" not in _plan(tmp_path, ema_decay=0.0).train_command()
     steps_only = _plan(tmp_path, minutes=0.0, steps=40).train_command()
