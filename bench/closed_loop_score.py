@@ -61,7 +61,7 @@ def score_runs(pairs: list[tuple[str, str]], frames: tuple[int, int] | None = No
               "median_t_cm": float(np.median(t_cm)) if len(t_cm) else float("nan"),
               "median_t_norm": float(np.median(t_norm)) if len(t_norm) else float("nan")}
     if per_object:
-        result["per_object"] = miss_breakdown({**errors, "matched": len(rot), "predicted": predicted}, truth)
+        result["per_object"] = miss_breakdown(errors, truth)
     return result
 
 
