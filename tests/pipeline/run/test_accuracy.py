@@ -34,7 +34,6 @@ def test_ground_truth_poses_are_all_hits():
 
 def test_each_kind_of_miss_lands_in_its_column():
     frames, refs = _truth_as_run()
-    names = {}
     for fp in frames:
         for inst in fp.instances:
             if inst.category == "camera":       # too far along the viewing ray by 0.3·d: a translation miss
