@@ -200,6 +200,10 @@ class LAPOSE_OT_export_training(_NeedsImportedPoses, bpy.types.Operator):
     partial_frames: BoolProperty(name="Frames partly reviewed", default=False,
                                  description="Also export frames with unreviewed instances, labelling only the "
                                              "reviewed ones (for pose fine-tuning; not for detector training)")
+    masks: EnumProperty(name="Object masks", default="PROXY", items=[
+        ("RUN", "The run's masks", "The masks the pose network was given (masks/ of the lapose run beside the "
+                                   "poses file); the proxy silhouette where the run has none"),
+        ("PROXY", "Proxy silhouettes", "The proxy mesh's silhouette at the corrected pose")])
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -209,13 +213,17 @@ class LAPOSE_OT_export_training(_NeedsImportedPoses, bpy.types.Operator):
         if not self.directory:
             self.report({"ERROR"}, "choose a dataset root folder")
             return {"CANCELLED"}
+        counts: dict = {}
         try:
             written = exporter.export_training(context.scene, self.directory, self.only_reviewed, self.split,
-                                               self.proxy_shape, self.sequence, self.partial_frames)
+                                               self.proxy_shape, self.sequence, self.partial_frames,
+                                               masks=self.masks.lower(), report=counts)
         except (ValueError, FileNotFoundError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"LaPose: wrote {len(written)} training samples to {self.directory}")
+        self.report({"INFO"}, f"LaPose: wrote {len(written)} training samples to {self.directory} "
+                              f"({counts['run_masks']} objects with the run's masks, {counts['proxy_masks']} "
+                              "with proxy silhouettes)")
         return {"FINISHED"}
 
 

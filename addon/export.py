@@ -13,14 +13,21 @@ from . import blender_io as bio, proxy_meshes
 from . import review
 from ._lapose.categories import category as category_info
 from ._lapose.formats import nocs_dataset as layout, png, poses as poses_format
+from ._lapose.formats import instance_masks
 from ._lapose.formats import world as world_format
 from ._lapose.formats.safe_pickle import load_pickle
-from ._lapose.geometry import Intrinsics, mask_to_bbox
+from ._lapose.geometry import Intrinsics, box_iou, extend_values, mask_to_bbox
 
 #: A keyed pose within these tolerances of the stored original counts as unchanged; F-curves hold
 #: float32, so an untouched pose comes back with ~1e-7 noise, a human edit moves ≥ 1 mm / 1°.
 UNCHANGED_ROTATION_TOL = 1e-5
 UNCHANGED_TRANSLATION_TOL = 1e-5  # metres
+#: Object masks of a training export: the run's own (``masks/`` beside the poses file; the proxy
+#: silhouette where it has none) or always the proxy mesh's silhouette.
+MASK_SOURCES = ("run", "proxy")
+#: A run mask labels an instance only when its tight box overlaps the instance's detection box this much
+#: (a mask file of another run, or of other track ids, is not used).
+MIN_RUN_MASK_BOX_IOU = 0.5
 
 
 def _same(a, b, tol) -> bool:
@@ -318,7 +325,8 @@ def check_reviewed(scene) -> int:
 
 
 def export_training(scene, directory: str, only_reviewed: bool = True, split: str = "train",
-                    shape: str = "MESH", sequence: str = "", partial_frames: bool = False) -> list[str]:
+                    shape: str = "MESH", sequence: str = "", partial_frames: bool = False,
+                    masks: str = "proxy", report: dict | None = None) -> list[str]:
     """Write NOCS-layout samples (color, coord, mask, depth, meta, label) for reviewed frames.
 
     A frame is exported when every instance in it is verified or corrected (``only_reviewed``), so
@@ -331,12 +339,23 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     with Cycles on the CPU from the category proxy mesh (the generator's shape, NOCS-normalised),
     stretched to the instance's normalised size, at its corrected pose; the label scale is the
     unit-diagonal one (``d·‖s_norm‖``), so NOCS coordinates stay in the unit-diagonal box.  Depth is
-    the proxies' z-depth (metres), 0 elsewhere.  Image prefixes are ``<split>/<sequence>/<frame>``
+    the proxies' z-depth (metres), 0 elsewhere.  With ``masks="run"`` an instance's mask is instead the
+    mask the pose network was given at inference (``masks/NNNNNN.png`` of the ``lapose run`` beside the
+    imported poses file, :mod:`lapose.formats.instance_masks`; the object's own pixels, whatever the
+    correction did to the pose): its NOCS map is the proxy's where the two overlap and the nearest proxy
+    pixels' elsewhere (:func:`lapose.geometry.extend_values`), its box the mask's.  An instance
+    without such a mask (no file, an empty mask, or a mask whose box overlaps the instance's detection
+    box less than ``MIN_RUN_MASK_BOX_IOU``) keeps the proxy silhouette.  ``report``, when given, gets
+    the counts ``run_masks`` and ``proxy_masks`` of labelled instances.  A mask file that is not a
+    16-bit PNG of the frame's size is refused (``ValueError``) before anything is written.
+    Image prefixes are ``<split>/<sequence>/<frame>``
     (sequence: the poses file's folder name unless given).  As the generator does, the proxies'
     surface points go to ``obj_models/synth_<split>.pkl`` (merged) and mugs get an identity
     ``mug_meta`` entry.  Returns the written prefixes (root-relative).
     """
     root = Path(os.path.abspath(bpy.path.abspath(directory)))
+    if masks not in MASK_SOURCES:
+        raise ValueError(f"masks must be one of {', '.join(MASK_SOURCES)}, got {masks!r}")
     if only_reviewed:
         check_reviewed(scene)
     src = bio.source_path(scene)
@@ -344,7 +363,13 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     intr = _export_camera(scene, records, split, root / layout.CAMERA_FILE)
     seq = _checked_sequence_name(sequence) if sequence else _sequence_name(src)
     written, models = [], {}
+    counts = {"run_masks": 0, "proxy_masks": 0}
     snapshot = SceneSnapshot(scene)
+    run_dir = Path(src).parent if (masks == "run" and src) else None
+    if run_dir is not None:   # a damaged mask file is refused before anything is written
+        for rec in records:
+            if _export_instances(scene, rec["frame"], snapshot, only_reviewed, partial_frames):
+                _run_masks(run_dir, rec)
     tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
     # Created last, just before the try: nothing that can raise stands between it and its removal.
     data_scene = _data_scene(scene, intr)
@@ -358,6 +383,8 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             image_path = _footage_image(rec, src)
             proxies, units = _link_nocs_proxies(scene, data_scene, frame, insts, shape, models)
             ids, depth, nocs = _render_ids_depth_nocs(data_scene, proxies, materials, tmp)
+            frame_masks = _run_masks(run_dir, rec) if run_dir is not None else None
+            ids, depth, nocs = _apply_run_masks(insts, ids, depth, nocs, frame_masks, counts)
             prefix_rel = f"{split}/{seq}/{frame:06d}"
             _write_sample(root / prefix_rel, image_path, insts, units, ids, depth, nocs, shape)
             written.append(prefix_rel)
@@ -365,7 +392,55 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
             _update_dataset_root(root, split, intr, written, models)
     finally:
         _remove_render_scene(data_scene, tmp)
+    if report is not None:
+        report.update(counts)
     return written
+
+
+def _run_masks(run_dir: Path, rec: dict) -> np.ndarray | None:
+    """The run's (H, W) track-id masks of a frame record, or None; ``ValueError`` for a damaged file."""
+    try:
+        return instance_masks.read_frame_masks(run_dir, rec["frame"], size_hw=(rec["height"], rec["width"]))
+    except instance_masks.InstanceMaskError as exc:
+        raise ValueError(f"{exc}: re-run `lapose run` to write the masks again, or export with the proxy "
+                         "silhouettes (masks: proxy)") from None
+
+
+def _apply_run_masks(insts: list, ids: np.ndarray, depth: np.ndarray, nocs: np.ndarray,
+                     frame_masks: np.ndarray | None, counts: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The proxy render (ids ``k + 1``, depth, NOCS) relabelled with the run's masks where they fit.
+
+    Instance ``k`` takes the pixels of its track in ``frame_masks`` when they are non-empty, its
+    proxy is visible, and the mask's box overlaps the instance's detection box by at least
+    ``MIN_RUN_MASK_BOX_IOU``; its NOCS map is extended from the proxy's over them, and its depth
+    kept where the proxy covers them (0 elsewhere).  Other instances keep their proxy silhouette
+    on the pixels no run mask claimed.  Counts go to ``counts``.
+    """
+    visible = [k for k in range(len(insts)) if (ids == k + 1).any()]
+    if frame_masks is None:
+        counts["proxy_masks"] += len(visible)
+        return ids, depth, nocs
+    new_ids = np.full_like(ids, layout.BACKGROUND_ID)
+    new_depth = np.zeros_like(depth)
+    new_nocs = np.zeros_like(nocs)
+    fallback = []
+    for k in visible:
+        proxy = ids == k + 1
+        track_id = int(insts[k].track_id)   # 0 is the masks' background: no run mask can hold track 0
+        own = frame_masks == track_id if track_id >= 1 else np.zeros_like(proxy)
+        box = mask_to_bbox(own)
+        if box is None or box_iou(box.astype(np.float64), np.asarray(insts[k].bbox, np.float64)) < MIN_RUN_MASK_BOX_IOU:
+            fallback.append(k)
+            continue
+        new_ids[own] = k + 1
+        new_nocs[own] = extend_values(nocs, proxy, own)[own]
+        new_depth[own & proxy] = depth[own & proxy]
+        counts["run_masks"] += 1
+    for k in fallback:   # the proxy silhouette, under the pixels the run's masks left free
+        free = (ids == k + 1) & (new_ids == layout.BACKGROUND_ID)
+        new_ids[free], new_depth[free], new_nocs[free] = k + 1, depth[free], nocs[free]
+        counts["proxy_masks"] += int(free.any())
+    return new_ids, new_depth, new_nocs
 
 
 def _export_camera(scene, records: list[dict], split: str, camera_file: Path) -> Intrinsics:

@@ -40,7 +40,7 @@ VENDOR_DIR = "_lapose"
 #: Files and folders of the lapose package the add-on ships (relative to the package folder).
 VENDORED = ("categories.py", "geometry", "blender", "formats/atomic.py", "formats/schema_check.py", "formats/poses.py",
             "formats/poses_schema.json", "formats/world.py", "formats/world_schema.json",
-            "formats/png.py", "formats/nocs_dataset.py", "formats/safe_pickle.py")
+            "formats/png.py", "formats/nocs_dataset.py", "formats/safe_pickle.py", "formats/instance_masks.py")
 #: Top-level imports allowed in shipped code (Blender's Python has the stdlib and numpy).
 ALLOWED_IMPORTS = {"bpy", "bpy_extras", "mathutils", "numpy", "addon_utils", "__future__"}
 STAGING_MARKER = ".lapose-staging"

@@ -98,6 +98,9 @@ def main(argv=None) -> int:
     p.add_argument("--sequence", default="", help="sample prefix folder (default: the poses file's folder name)")
     p.add_argument("--frames", default="", metavar="A-B",
                    help="correct only instances of frames A..B (the rest of the sequence is held out); default all")
+    p.add_argument("--masks", choices=("run", "proxy"), default="proxy",
+                   help="object masks of the exported samples: the run's own (masks/ beside --poses) or the proxy "
+                        "silhouettes (the export operator's 'Object masks')")
     p.add_argument("--blend", default=None, help="also save the corrected scene as this .blend")
     args = p.parse_args(argv)
     if args.corrections < 0:
@@ -141,7 +144,7 @@ def main(argv=None) -> int:
             with open(listed, encoding="utf-8") as fh:
                 before = {line.strip() for line in fh if line.strip()}
         assert bpy.ops.lapose.export_training(directory=os.path.abspath(args.samples), only_reviewed=True,
-                                              partial_frames=True, split="train",
+                                              partial_frames=True, split="train", masks=args.masks.upper(),
                                               sequence=args.sequence) == {"FINISHED"}
         with open(listed, encoding="utf-8") as fh:
             written = sorted({line.strip() for line in fh if line.strip()} - before)

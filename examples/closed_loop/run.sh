@@ -32,6 +32,8 @@
 #               by every run, before and after [models/scale_default.pt when present]
 #   CORRECT_FUSE  `lapose run --fuse` of the sequences to correct [on]: with the solved world (world.json) the
 #               add-on shows one proxy per object and one correction counts for all its frames; off: per frame
+#   MASKS       object masks of the exported samples: run (the masks lapose run gave the network, OUT/masks of
+#               the base run; the proxy silhouette where it has none) or proxy (the proxy mesh's silhouette) [proxy]
 #   POOL_SIZE   shapes per category the sequences draw from (`lapose data sequence --pool-size`) [0: the whole
 #               test pool, 25 per category]; e.g. 2: the same objects recur across the sequences, as a user's own do
 #   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
@@ -62,6 +64,7 @@ TRAIN_SEED=${TRAIN_SEED:-0}
 PRECISION=${PRECISION:-auto}
 DEPTH_FACTORS=${DEPTH_FACTORS:-keep}
 POOL_SIZE=${POOL_SIZE:-0}
+MASKS=${MASKS:-proxy}
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
   FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
@@ -77,6 +80,7 @@ fi
 if [ ! -f "$BASE" ]; then echo "closed loop: error: base model $BASE not found" >&2; exit 2; fi
 case "$PRECISION" in auto|fp32|bf16) ;; *) echo "closed loop: error: PRECISION=$PRECISION is not one of auto, fp32, bf16" >&2; exit 2;; esac
 case "$DEPTH_FACTORS" in keep|drop) ;; *) echo "closed loop: error: DEPTH_FACTORS=$DEPTH_FACTORS is not keep or drop" >&2; exit 2;; esac
+case "$MASKS" in run|proxy) ;; *) echo "closed loop: error: MASKS=$MASKS is not run or proxy" >&2; exit 2;; esac
 if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
 NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
 if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
@@ -113,8 +117,8 @@ for s in "${HELDOUT_SEEDS[@]}"; do render "$HELDOUT_SET" "$s"; done
 # 2. The model's poses on all of it (ground-truth masks: the pose network is what is fine-tuned).  The base
 #    model's runs are kept under DATA/poses/<its sha256> and reused by later runs of this script.
 SCALE_ARGS=(); if [ -f "$SCALE" ]; then SCALE_ARGS=(--scale-ckpt "$SCALE"); fi
-posed() {  # posed CKPT RUN_FOLDER SET SEED FUSE
-  if [ ! -f "$2/poses.jsonl" ]; then
+posed() {  # posed CKPT RUN_FOLDER SET SEED FUSE   (runs cached before lapose run wrote masks/ are redone)
+  if [ ! -f "$2/poses.jsonl" ] || [ ! -d "$2/masks" ]; then
     nice -n 5 "$LAPOSE" run "$DATA/$3/seq$4" --ckpt "$1" "${SCALE_ARGS[@]}" --gt-masks --fuse "$5" --no-overlays \
       --progress none --overwrite --out "$2" > /dev/null
   fi
@@ -134,7 +138,7 @@ log "annotating: $K_PER_SEQ correction(s) per sequence"
 for s in "${CORRECT_SEEDS[@]}"; do
   nice -n 5 "$PYTHON" examples/closed_loop/annotate.py --zip "$ZIP" \
     --poses "$BEFORE/$CORRECT_SET-fuse-$CORRECT_FUSE/seq$s/poses.jsonl" --truth "$DATA/$CORRECT_SET/seq$s/poses_gt.jsonl" \
-    --corrections "$K_PER_SEQ" --frames "$CORRECT_FRAMES" --samples "$OUT/samples" --sequence "seq$s" \
+    --corrections "$K_PER_SEQ" --frames "$CORRECT_FRAMES" --samples "$OUT/samples" --sequence "seq$s" --masks "$MASKS" \
     | tail -n 1 >> "$OUT/annotations.jsonl"
 done
 

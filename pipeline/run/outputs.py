@@ -1,4 +1,5 @@
-"""Stage 4 of ``lapose run``: the exports (BOP CSV, NOCS results) and the overlays / overlay video."""
+"""Stage 4 of ``lapose run``: the exports (BOP CSV, NOCS results), the instance masks and the overlays /
+overlay video."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lapose.formats import bop
+from lapose.formats import bop, instance_masks
 from lapose.formats.poses import FramePoses
 
 from . import exports, overlays
@@ -25,6 +26,23 @@ def write_exports(prep: PreparedRun, manifest: RunManifest, out: Path, frames_po
     bop.write_bop_csv(out / "exports", done, im_ids, prep.config.bop_scene_id, times)
     exports.write_nocs_results(out / "exports" / "nocs", done, {fp.frame: refs[fp.frame].name for fp in done},
                                extras)
+
+
+def write_instance_masks(prep: PreparedRun, manifest: RunManifest, out: Path, frames_poses: list[FramePoses],
+                         orders: dict[int, list[int]]) -> None:
+    """``OUT/masks/NNNNNN.png`` for every done frame (:mod:`lapose.formats.instance_masks`): each written
+    instance's detection mask under its track id; the mask files of the run's other frames are removed."""
+    done = set()
+    for fp in frames_poses:
+        if not manifest.is_done(fp.frame) or fp.frame not in orders:
+            continue
+        cached = _load_frame_cache(_cache_path(out, fp.frame), fp.frame)
+        masks = cached.masks()
+        by_track = {inst.track_id: masks[j] for inst, j in zip(fp.instances, orders[fp.frame])}
+        scores = {inst.track_id: float(cached.scores[j]) for inst, j in zip(fp.instances, orders[fp.frame])}
+        instance_masks.write_frame_masks(out, fp.frame, by_track, scores, size_hw=tuple(cached.hw))
+        done.add(fp.frame)
+    instance_masks.remove_frame_masks(out, [r.index for r in prep.frames if r.index not in done])
 
 
 def write_overlays(prep: PreparedRun, manifest: RunManifest, out: Path, frames_poses: list[FramePoses],

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from lapose.categories import CATEGORIES
+from lapose.formats import instance_masks
 from lapose.formats.world import WORLD_FILE
 
 from . import fusion
@@ -107,6 +108,7 @@ def planned_outputs(cfg: RunConfig, frames: list[FrameRef]) -> list[str]:
     for ref in frames:
         paths.append(_cache_path(Path(), ref.index).as_posix())
         paths.append(f"exports/nocs/results_{ref.name}.pkl")
+        paths.append(instance_masks.mask_path(Path(), ref.index).as_posix())
         if cfg.overlays:
             paths.append(f"overlays/{ref.name}.png")
             if cfg.heatmap:

@@ -39,7 +39,7 @@ from .detections import InstanceDetection
 from .inputs import FrameReader, FrameReadError, FrameRef, frame_key
 from .manifest import RunManifest, atomic_write_json, prepare_output
 from .models import Estimator, InstanceDetector, load_detector, load_estimator
-from .outputs import write_exports, write_overlays
+from .outputs import write_exports, write_instance_masks, write_overlays
 from .post import build_poses, camera_path
 from .prepare import PreparedRun, _to_model_detection, candidate_floor, prepare_run
 from .tracking import TrackInput, merge_duplicates
@@ -250,6 +250,7 @@ def finish_run(run: OpenRun, model_info: ModelInfo, estimator: Estimator) -> Run
     stage["write"] += time.perf_counter() - t_post - stage["fusion"]
     t_exp = time.perf_counter()
     write_exports(prep, manifest, out, frames_poses, extras)
+    write_instance_masks(prep, manifest, out, frames_poses, orders)
     stage["export"] = time.perf_counter() - t_exp
     if cfg.overlays:
         t_ov = time.perf_counter()

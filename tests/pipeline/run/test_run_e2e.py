@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli.main import main
+from lapose.formats.instance_masks import read_frame_masks
 from lapose.formats.nocs_results import read_results
 from lapose.formats.poses import read_poses, validate_with_jsonschema
 
@@ -48,6 +49,12 @@ def test_end_to_end_outputs(tmp_path, sequence, tiny_checkpoint, capsys):
         assert bottle.extra["scale_source"] == "object_size" and mug.extra["scale_source"] == "scale_net"
         assert set(bottle.uncertainty) <= {"conv", "dino"} and bottle.model.id
         assert bottle.bbox.tolist() == [30, 10 + 2 * fp.frame, 69, 39 + 2 * fp.frame]  # y1 x1 y2 x2 (exclusive), cv2 fills inclusive
+    # the network's input masks, per frame under the track ids (the detections' masks here)
+    for fp in frames:
+        ids = read_frame_masks(out, fp.frame, size_hw=(120, 160))
+        for inst, mask in zip(fp.instances, sequence["masks"][fp.frame]):
+            np.testing.assert_array_equal(ids == inst.track_id, mask)
+        assert set(np.unique(ids)) == {0, 1, 2}
     # one metric scale per track: the size does not breathe
     assert len({tuple(np.round(f.instances[1].size, 12)) for f in frames}) == 1
 
@@ -96,7 +103,8 @@ def _outputs(out: Path) -> dict:
     nocs = read_results(out / "exports" / "nocs")
     return {"poses": (out / "poses.jsonl").read_bytes(), "bop": bop,
             "nocs": [(r["pred_RTs"].tobytes(), r["pred_scales"].tobytes()) for r in nocs],
-            "overlays": {p.name: p.read_bytes() for p in sorted((out / "overlays").iterdir())}}
+            "overlays": {p.name: p.read_bytes() for p in sorted((out / "overlays").iterdir())},
+            "masks": {p.name: p.read_bytes() for p in sorted((out / "masks").iterdir())}}
 
 
 def test_resume_after_kill_matches_uninterrupted_run(tmp_path, seq_factory, tiny_checkpoint):
