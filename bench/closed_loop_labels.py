@@ -10,8 +10,8 @@ samples*) is compared with the generator's truth of that frame (``<sequences>/<s
 <frame>_label.pkl`` and ``_mask.png``).  Each exported instance is paired with the same-category
 true instance nearest in translation, and gets:
 
-- ``mask_iou``: its exported mask (the proxy mesh rendered at the label pose) against the true
-  visible silhouette;
+- ``mask_iou``: its exported mask (the proxy mesh rendered at the label pose, or with the export's
+  *Object masks: the run's* the mask the run gave the network) against the true visible silhouette;
 - ``rot_deg``: the label's rotation error (y-axis angle for bottle, bowl, can and a mug whose
   handle is hidden; geodesic otherwise);
 - ``t_norm``: ‖t_label − t_true‖ / d_true, the scale-free translation error.
