@@ -75,8 +75,8 @@ def test_decode_uses_every_filter():
         predictor = [0, left, prior, (left + prior) // 2, paeth][y]
         lines.append(np.concatenate([[y], (raw[y] - predictor) % 256]).astype(np.uint8))
     header = struct.pack(">IIBBBBB", 6, h, 8, 2, 0, 0, 0)
-    data = (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(np.concatenate(lines).tobytes()))
-            + _chunk(b"IEND", b""))
+    idat = zlib.compress(np.concatenate(lines).tobytes())
+    data = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", idat) + _chunk(b"IEND", b"")
     np.testing.assert_array_equal(decode_png(data), image)
 
 
