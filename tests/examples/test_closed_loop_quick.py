@@ -32,7 +32,7 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
            "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "3", "STEPS": "2",
            "BATCH": "2", "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny"),
            "TRAIN_ONLY": "pnp_net size_head", "LR": "0.002", "COORD_WEIGHT": "0.05", "ANCHOR": "0.5",
-           "TRAIN_SEED": "3", "DEPTH_FACTORS": "drop", "EMA": "0.9"}
+           "TRAIN_SEED": "3", "DEPTH_FACTORS": "drop", "EMA": "0.9", "MASKS": "run"}
     proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -63,6 +63,8 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     labels = json.loads((out / "labels.json").read_text())
     assert labels["corrected_here"]["instances"] == labels["all"]["instances"] == result["corrections"]
     assert labels["corrected_here"]["within_10deg_0.2d"] == 1.0 and labels["corrected_here"]["median_t_norm"] < 0.01
+    # MASKS=run: the samples carry the masks the base run gave the network (--gt-masks: the true ones).
+    assert labels["all"]["median_mask_iou"] == 1.0 and labels["all"]["mask_iou_under_0.5"] == 0.0
 
 
 @pytest.mark.parametrize("var, value", [("COORD_WEIGHT", "heavy"), ("COORD_WEIGHT", "-1"), ("LR", "1e-3x"),
@@ -81,6 +83,7 @@ def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var
 
 @pytest.mark.parametrize("var, value, message", [("PRECISION", "fp16", "PRECISION=fp16 is not one of auto, fp32, bf16"),
                                                  ("DEPTH_FACTORS", "kept", "DEPTH_FACTORS=kept is not keep or drop"),
+                                                 ("MASKS", "silhouette", "MASKS=silhouette is not run or proxy"),
                                                  ("EMA", "1", "EMA=1 is not a number between 0 and 1"),
                                                  ("EMA", "0", "EMA=0 is not a number between 0 and 1"),
                                                  ("EMA", "slow", "EMA=slow is not a number between 0 and 1")])
