@@ -365,21 +365,19 @@ def export_training(scene, directory: str, only_reviewed: bool = True, split: st
     written, models = [], {}
     counts = {"run_masks": 0, "proxy_masks": 0}
     snapshot = SceneSnapshot(scene)
+    to_export = [(rec, insts) for rec in records
+                 if (insts := _export_instances(scene, rec["frame"], snapshot, only_reviewed, partial_frames))]
     run_dir = Path(src).parent if (masks == "run" and src) else None
     if run_dir is not None:   # a damaged mask file is refused before anything is written
-        for rec in records:
-            if _export_instances(scene, rec["frame"], snapshot, only_reviewed, partial_frames):
-                _run_masks(run_dir, rec)
+        for rec, _ in to_export:
+            _run_masks(run_dir, rec)
     tmp = tempfile.mkdtemp(prefix="lapose-nocs-")
     # Created last, just before the try: nothing that can raise stands between it and its removal.
     data_scene = _data_scene(scene, intr)
     materials = _nocs_material(), _id_depth_material()
     try:
-        for rec in records:
+        for rec, insts in to_export:
             frame = rec["frame"]
-            insts = _export_instances(scene, frame, snapshot, only_reviewed, partial_frames)
-            if not insts:
-                continue
             image_path = _footage_image(rec, src)
             proxies, units = _link_nocs_proxies(scene, data_scene, frame, insts, shape, models)
             ids, depth, nocs = _render_ids_depth_nocs(data_scene, proxies, materials, tmp)
