@@ -1,9 +1,10 @@
 """``masks/NNNNNN.png``: the instance masks of a ``lapose run`` — the pixels the pose network was given.
 
 Written by ``lapose run`` beside ``poses.jsonl`` (one file per frame that has a pose record; NNNNNN
-is the record's ``frame``, six digits); read by the Blender add-on's training export, which labels
-an object with the mask the network sees at inference instead of the proxy mesh's silhouette
-(docs/closed_loop.md, "The footage's own masks").  Documented in ``docs/pose_format.md``.
+is the record's ``frame``, six digits); read by the Blender add-on's training export, which can
+label an object with the mask the network sees at inference instead of the proxy mesh's silhouette
+(docs/blender_addon.md, "Object masks: the run's own"; measured in docs/closed_loop.md, eighteenth
+session).  Documented in ``docs/pose_format.md``.
 
 Conventions:
 

@@ -22,13 +22,12 @@ def extend_values(values: np.ndarray, known: np.ndarray, region: np.ndarray) -> 
     if values.ndim != 3 or known.shape != values.shape[:2] or region.shape != known.shape:
         raise ValueError(f"extend_values: values (H, W, C) and masks (H, W) of one size, got {values.shape}, "
                          f"{known.shape}, {region.shape}")
-    out = values.astype(np.float64, copy=True)
     todo = region & ~known
     if not todo.any() or not known.any():
-        return out.astype(values.dtype)
+        return values.copy()
     ys, xs = np.nonzero(known | region)
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    win = out[y0:y1, x0:x1]
+    win = values[y0:y1, x0:x1].astype(np.float64)   # grown in place; only its region pixels are kept
     have = known[y0:y1, x0:x1].copy()
     left = todo[y0:y1, x0:x1].copy()
     h, w = have.shape
@@ -46,6 +45,7 @@ def extend_values(values: np.ndarray, known: np.ndarray, region: np.ndarray) -> 
         win[new] = total[new] / count[new][:, None]
         have |= new
         left &= ~new
-    result = values.astype(np.float64, copy=True)
-    result[region] = out[region]
-    return result.astype(values.dtype)
+    result = values.copy()
+    keep = region[y0:y1, x0:x1]
+    result[y0:y1, x0:x1][keep] = win[keep].astype(values.dtype)
+    return result
