@@ -87,6 +87,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     seq.add_argument("--pool-size", type=int, default=0, metavar="N",
                      help="shapes per category to draw from (default 0: the whole pool, 25 shapes); a small pool "
                           "makes the same objects recur across sequences, as a user's own objects do")
+    seq.add_argument("--object-looks", choices=("scene", "object"), default="scene",
+                     help="with --appearance varied: draw each object's look anew in every sequence (scene, the "
+                          "default) or keep one look per object in every sequence (object), as a user's own objects "
+                          "keep theirs; the table, light and camera effects of a seed are the same either way")
     seq.add_argument("--frame-format", choices=("png", "jpg"), default="png",
                      help="colour frames as lossless PNG (default) or JPEG (about a third of the size)")
     seq.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality 1..100 of --frame-format jpg")
@@ -172,7 +176,8 @@ def run_sequence(args) -> int:
 
     cats = tuple(category(c.strip()).name for c in args.categories.split(",")) if args.categories else CATEGORIES
     scene = SceneConfig(intrinsics=parse_intrinsics(args.intrinsics), categories=cats, min_objects=args.objects,
-                        max_objects=args.objects, max_distractors=0, appearance=args.appearance, **SEQUENCE_VIEW)
+                        max_objects=args.objects, max_distractors=0, appearance=args.appearance,
+                        object_looks=args.object_looks, **SEQUENCE_VIEW)
     config = SequenceConfig(out=args.out, frames=args.frames, seed=args.seed, path=args.path, sweep_deg=args.sweep,
                             objects=args.objects, split=args.split, pool_size=args.pool_size, workers=args.workers,
                             threads_per_worker=args.threads, render=_render_config(args), scene=scene,

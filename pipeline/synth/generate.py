@@ -47,7 +47,7 @@ GENERATOR_VERSION = "1.0.0"
 #: in the run settings of runs with ``--meshes`` only, so other folders resume as before.
 USER_MESH_VERSION = 2
 #: Scene settings added after 1.0.0, left out of the run settings at these values (the earlier behaviour).
-LATER_SCENE_DEFAULTS = {"appearance": "plain", "focal_jitter": 0.0, "principal_jitter": 0.0}
+LATER_SCENE_DEFAULTS = {"appearance": "plain", "focal_jitter": 0.0, "principal_jitter": 0.0, "object_looks": "scene"}
 PROGRESS_DIR = ".progress"
 STAGING_DIR = ".staging"
 log = logging.getLogger("lapose.synth")

@@ -28,6 +28,8 @@ HANDLE_OFFSET = 128
 #: Largest instance id (ids + HANDLE_OFFSET must stay below 255 = background).
 MAX_INSTANCES = 100
 PLANE_TEXTURES: tuple[str, ...] = ("noise", "checker", "voronoi", "wave", "bricks", "plain")
+#: Sources of the varied preset's object looks (:attr:`SceneConfig.object_looks`).
+OBJECT_LOOKS: tuple[str, ...] = ("scene", "object")
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,10 @@ class SceneConfig:
     #: principal point moves by up to ``principal_jitter`` × width/height.  0 = the one K for all.
     focal_jitter: float = 0.0
     principal_jitter: float = 0.0
+    #: Where the varied preset's object looks come from: "scene" (drawn anew in every scene) or
+    #: "object" (one look per shape, the same in every scene and sequence, as a user's own objects
+    #: keep theirs; the scene's table, light, world and camera effects are those of "scene").
+    object_looks: str = "scene"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.focal_jitter <= 2.0:
@@ -62,6 +68,10 @@ class SceneConfig:
             raise ValueError(f"--principal-jitter must be in [0, 0.25], got {self.principal_jitter}")
         if self.appearance not in looks.APPEARANCES:
             raise ValueError(f"appearance must be one of {', '.join(looks.APPEARANCES)}, got {self.appearance!r}")
+        if self.object_looks not in OBJECT_LOOKS:
+            raise ValueError(f"--object-looks must be one of {', '.join(OBJECT_LOOKS)}, got {self.object_looks!r}")
+        if self.object_looks == "object" and self.appearance != "varied":
+            raise ValueError("--object-looks object needs --appearance varied (it keeps each object's varied look)")
         if not 1 <= self.min_objects <= self.max_objects <= MAX_INSTANCES:
             raise ValueError(f"need 1 <= min_objects <= max_objects <= {MAX_INSTANCES}, "
                              f"got {self.min_objects}, {self.max_objects}")
@@ -340,7 +350,7 @@ def sample_scene(rng: np.random.Generator, config: SceneConfig, shape_provider: 
                                            "elevation_deg": float(elevation), "azimuth_deg": float(azimuth),
                                            "roll_deg": float(roll)}})
         if config.appearance == "varied":
-            vary_appearance(spec, look_rng, config.backgrounds)
+            vary_appearance(spec, look_rng, config.backgrounds, config.object_looks)
         return spec
     raise RuntimeError("could not find a camera that frames every object")
 
@@ -354,12 +364,23 @@ def image_intrinsics(rng: np.random.Generator, config: SceneConfig) -> Intrinsic
                       base.width, base.height)
 
 
-def vary_appearance(spec: SceneSpec, rng: np.random.Generator, backgrounds: Sequence[str] = ()) -> None:
+def object_look_rng(shape: Shape) -> np.random.Generator:
+    """The look stream of one shape under ``object_looks="object"``: keyed by its geometry
+    (:meth:`Shape.fingerprint`), so the same object gets the same look in every scene."""
+    return np.random.default_rng(np.random.SeedSequence([int(shape.fingerprint()[:16], 16), 6007]))
+
+
+def vary_appearance(spec: SceneSpec, rng: np.random.Generator, backgrounds: Sequence[str] = (),
+                    object_looks: str = "scene") -> None:
     """Replace the plain looks of ``spec`` (materials, table, lights, world) by varied ones, in place,
-    and add post-render camera effects (``pipeline.synth.appearance``)."""
+    and add post-render camera effects (``pipeline.synth.appearance``).  ``object_looks``: see
+    :attr:`SceneConfig.object_looks`."""
     photos, hdris = looks.photo_library(), looks.hdri_library()
     for obj in spec.objects:
+        # Drawn from the scene's stream in both modes, so the table, light and effects below stay the same.
         obj.materials = looks.varied_object_materials(rng, obj.shape, photos)
+        if object_looks == "object":
+            obj.materials = looks.varied_object_materials(object_look_rng(obj.shape), obj.shape, photos)
     spec.table = looks.varied_table(rng, photos, backgrounds, spec.table)
     lights, spec.world = looks.varied_lights(rng, hdris)
     spec.lights = [LightSpec(**light) for light in lights]

@@ -225,6 +225,8 @@ def render_sequence(config: SequenceConfig) -> dict:
     settings.update(appearance_settings(config.scene.appearance))  # none for "plain" (earlier records)
     settings.update({k: getattr(config.scene, k) for k in ("focal_jitter", "principal_jitter")
                      if getattr(config.scene, k)})
+    if config.scene.object_looks != "scene":  # earlier sequences keep their settings record
+        settings["object_looks"] = config.scene.object_looks
     if config.pool_size:  # the whole pool keeps the settings record of earlier versions
         settings["pool_size"] = config.pool_size
     if config.frame_format != "png":  # PNG sequences keep the settings record of earlier versions

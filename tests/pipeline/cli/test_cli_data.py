@@ -29,6 +29,8 @@ def test_cli_rejects_bad_arguments_before_rendering(tmp_path, capsys):
     assert main(["data", "sequence", "--out", str(tmp_path / "s"), "--frames", "0"]) == 2
     assert main(["data", "sequence", "--out", str(tmp_path / "s"), "--frames", "2", "--pool-size", "-1"]) == 2
     assert "--pool-size must be >= 0" in capsys.readouterr().err
+    assert main(["data", "sequence", "--out", str(tmp_path / "s"), "--frames", "2", "--object-looks", "object"]) == 2
+    assert "--object-looks object needs --appearance varied" in capsys.readouterr().err
     assert main(["data", "prepare", "--data", str(tmp_path / "missing")]) == 2
     assert not (tmp_path / "d" / "train").exists() and not (tmp_path / "s" / "frames").exists()
 

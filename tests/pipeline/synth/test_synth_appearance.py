@@ -168,6 +168,47 @@ def test_a_varied_sequence_has_the_scene_and_camera_path_of_the_plain_one():
     assert spec_a.camera_effects is None and spec_b.camera_effects is not None
 
 
+def test_object_looks_keep_each_objects_look_across_sequences_and_leave_the_scene_alone():
+    from pipeline.synth.sequence import SequenceConfig, build_scene
+
+    def scenes(object_looks):
+        scene = SceneConfig(intrinsics=SMALL_CAMERA, max_distractors=0, appearance="varied", object_looks=object_looks)
+        return [build_scene(SequenceConfig(out="unused", frames=3, seed=seed, objects=4, pool_size=2,
+                                           scene=scene))[0] for seed in range(6)]
+
+    def looks_by_shape(specs):
+        found: dict[str, list[str]] = {}
+        for spec in specs:
+            for obj in spec.objects:
+                found.setdefault(obj.shape.shape_id, []).append(json.dumps(obj.materials, sort_keys=True))
+        return found
+
+    per_scene, per_object = scenes("scene"), scenes("object")
+    recurring = {k: v for k, v in looks_by_shape(per_object).items() if len(v) > 1}
+    assert recurring, "the small pool should make objects recur"
+    assert all(len(set(v)) == 1 for v in recurring.values())  # one look per object
+    assert all(len(set(looks_by_shape(per_scene)[k])) > 1 for k in recurring)  # the default draws anew
+    for a, b in zip(per_scene, per_object):  # only the object looks differ
+        assert _spec_json_without_materials(a) == _spec_json_without_materials(b)
+        assert json.dumps(a.camera_effects, sort_keys=True, default=str) == \
+            json.dumps(b.camera_effects, sort_keys=True, default=str)
+    with pytest.raises(ValueError, match="--object-looks object needs --appearance varied"):
+        SceneConfig(object_looks="object")
+    with pytest.raises(ValueError, match="--object-looks must be one of scene, object"):
+        SceneConfig(appearance="varied", object_looks="fixed")
+
+
+def _spec_json_without_materials(spec) -> str:
+    saved = [o.materials for o in spec.objects]
+    try:
+        for o in spec.objects:
+            o.materials = {}
+        return _spec_json(spec)
+    finally:
+        for o, m in zip(spec.objects, saved):
+            o.materials = m
+
+
 @pytest.mark.blender
 @pytest.mark.skipif(not HAS_BPY, reason="bpy is not installed")
 def test_varied_sequence_renders_with_the_labels_of_a_still_camera(tmp_path):
