@@ -34,6 +34,8 @@
 #               add-on shows one proxy per object and one correction counts for all its frames; off: per frame
 #   MASKS       object masks of the exported samples: run (the masks lapose run gave the network, OUT/masks of
 #               the base run; the proxy silhouette where it has none) or proxy (the proxy mesh's silhouette) [proxy]
+#   OBJECT_LOOKS  `lapose data sequence --object-looks` of every sequence: scene (each object's look drawn anew in
+#               every sequence) or object (each object keeps one look, as a user's own objects do) [scene]
 #   POOL_SIZE   shapes per category the sequences draw from (`lapose data sequence --pool-size`) [0: the whole
 #               test pool, 25 per category]; e.g. 2: the same objects recur across the sequences, as a user's own do
 #   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
@@ -65,6 +67,7 @@ PRECISION=${PRECISION:-auto}
 DEPTH_FACTORS=${DEPTH_FACTORS:-keep}
 POOL_SIZE=${POOL_SIZE:-0}
 MASKS=${MASKS:-proxy}
+OBJECT_LOOKS=${OBJECT_LOOKS:-scene}
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
   FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
@@ -81,6 +84,7 @@ if [ ! -f "$BASE" ]; then echo "closed loop: error: base model $BASE not found" 
 case "$PRECISION" in auto|fp32|bf16) ;; *) echo "closed loop: error: PRECISION=$PRECISION is not one of auto, fp32, bf16" >&2; exit 2;; esac
 case "$DEPTH_FACTORS" in keep|drop) ;; *) echo "closed loop: error: DEPTH_FACTORS=$DEPTH_FACTORS is not keep or drop" >&2; exit 2;; esac
 case "$MASKS" in run|proxy) ;; *) echo "closed loop: error: MASKS=$MASKS is not run or proxy" >&2; exit 2;; esac
+case "$OBJECT_LOOKS" in scene|object) ;; *) echo "closed loop: error: OBJECT_LOOKS=$OBJECT_LOOKS is not scene or object" >&2; exit 2;; esac
 if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
 NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
 if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
@@ -106,6 +110,7 @@ log() { echo "[$(date +%H:%M:%S)] $*"; }
 render() {  # render SET SEED
   local dir="$DATA/$1/seq$2"
   nice -n 5 "$LAPOSE" data sequence --out "$dir" --frames $FRAMES --objects $OBJECTS --seed "$2" --appearance varied --pool-size "$POOL_SIZE" \
+    --object-looks "$OBJECT_LOOKS" \
     --intrinsics "$INTRINSICS" \
     --path handheld --sweep 90 --quality fast --workers 1 --no-progress > "$dir.render.json"
 }

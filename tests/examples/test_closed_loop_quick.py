@@ -84,6 +84,7 @@ def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var
 @pytest.mark.parametrize("var, value, message", [("PRECISION", "fp16", "PRECISION=fp16 is not one of auto, fp32, bf16"),
                                                  ("DEPTH_FACTORS", "kept", "DEPTH_FACTORS=kept is not keep or drop"),
                                                  ("MASKS", "silhouette", "MASKS=silhouette is not run or proxy"),
+                                                 ("OBJECT_LOOKS", "fixed", "OBJECT_LOOKS=fixed is not scene or object"),
                                                  ("EMA", "1", "EMA=1 is not a number between 0 and 1"),
                                                  ("EMA", "0", "EMA=0 is not a number between 0 and 1"),
                                                  ("EMA", "slow", "EMA=slow is not a number between 0 and 1")])
