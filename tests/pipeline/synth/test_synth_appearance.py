@@ -198,6 +198,27 @@ def test_object_looks_keep_each_objects_look_across_sequences_and_leave_the_scen
         SceneConfig(appearance="varied", object_looks="fixed")
 
 
+def test_object_looks_are_recorded_and_a_sequence_does_not_resume_with_the_other_setting(tmp_path, monkeypatch):
+    from pipeline.synth import sequence as seq
+
+    monkeypatch.setattr(seq, "check_blender", lambda: None)  # the settings are checked before any rendering
+    monkeypatch.setattr(seq, "_render_locked", lambda config, spec, path: {"frames_completed": 0})
+    own = SceneConfig(intrinsics=SMALL_CAMERA, max_distractors=0, appearance="varied", object_looks="object")
+    config = seq.SequenceConfig(out=str(tmp_path / "own"), frames=2, seed=1, objects=2, scene=own, progress=False)
+    seq.render_sequence(config)
+    record = tmp_path / "own" / ".progress" / "sequence.config.json"
+    assert json.loads(record.read_text())["object_looks"] == "object"
+    before = record.read_bytes()
+    with pytest.raises(ValueError, match="other settings.*object_looks"):
+        seq.render_sequence(dataclasses.replace(config, scene=dataclasses.replace(own, object_looks="scene")))
+    assert record.read_bytes() == before
+    # The default keeps the record of sequences made before the setting existed.
+    default = dataclasses.replace(config, out=str(tmp_path / "scene"),
+                                  scene=dataclasses.replace(own, object_looks="scene"))
+    seq.render_sequence(default)
+    assert "object_looks" not in json.loads((tmp_path / "scene" / ".progress" / "sequence.config.json").read_text())
+
+
 def _spec_json_without_materials(spec) -> str:
     saved = [o.materials for o in spec.objects]
     try:
