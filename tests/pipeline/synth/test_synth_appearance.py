@@ -220,14 +220,7 @@ def test_object_looks_are_recorded_and_a_sequence_does_not_resume_with_the_other
 
 
 def _spec_json_without_materials(spec) -> str:
-    saved = [o.materials for o in spec.objects]
-    try:
-        for o in spec.objects:
-            o.materials = {}
-        return _spec_json(spec)
-    finally:
-        for o, m in zip(spec.objects, saved):
-            o.materials = m
+    return _spec_json(dataclasses.replace(spec, objects=[dataclasses.replace(o, materials={}) for o in spec.objects]))
 
 
 @pytest.mark.blender
