@@ -4,12 +4,14 @@
 # re-run on held-out footage of the same domain, scored against the generator's labels.
 #
 # Usage: examples/closed_loop/run.sh [--quick] [OUT]        (default OUT: out/examples/closed_loop[_quick])
-#   full: 5 sequences to correct, 6 other sequences held out (seeds below);
+#   full: 5 sequences to correct (CORRECT_SEQS), 6 other sequences held out (seeds below);
 #   --quick: one 16-frame sequence, the first half corrected, the second half held out ("the rest of the
 #   footage"), per-frame corrections (fusion would carry a correction into the held-out frames)
 # Environment (defaults in brackets; full / --quick):
 #   LOOP_DATA   where the sequences are rendered [OUT/data]; rendering resumes, so a second run reuses them
 #   K_PER_SEQ   instances corrected per correction sequence, most uncertain first [4 / 12]
+#   CORRECT_SEQS  how many sequences to correct (seeds 101, 102, ...; full run only) [5]; e.g. 13 with K_PER_SEQ=4:
+#               52 corrections, the curve's last point (docs/closed_loop.md)
 #   STEPS       fine-tune steps [600 / 60];  TIME_MIN: wall-clock cap of the fine-tune in minutes [15 / 3]
 #   BATCH       fine-tune batch size [16 / 8]
 #   LR          fine-tune peak learning rate [lapose train's default]
@@ -68,6 +70,11 @@ DEPTH_FACTORS=${DEPTH_FACTORS:-keep}
 POOL_SIZE=${POOL_SIZE:-0}
 MASKS=${MASKS:-proxy}
 OBJECT_LOOKS=${OBJECT_LOOKS:-scene}
+CORRECT_SEQS=${CORRECT_SEQS:-5}
+if ! [[ "$CORRECT_SEQS" =~ ^[0-9]+$ ]] || [ "$CORRECT_SEQS" -lt 1 ] || [ "$CORRECT_SEQS" -gt 99 ]; then
+  # seeds 101.. must stay below the held-out seeds 201-206
+  echo "closed loop: error: CORRECT_SEQS=$CORRECT_SEQS is not a whole number from 1 to 99 (e.g. CORRECT_SEQS=13)" >&2; exit 2
+fi
 if [ $QUICK = 1 ]; then
   CORRECT_SEEDS=(101); HELDOUT_SEEDS=(101); CORRECT_SET=split; HELDOUT_SET=split; CORRECT_FUSE=off
   FRAMES=${FRAMES:-16}; OBJECTS=${OBJECTS:-3}; HALF=$((FRAMES / 2))
@@ -75,7 +82,7 @@ if [ $QUICK = 1 ]; then
   K_PER_SEQ=${K_PER_SEQ:-12}; STEPS=${STEPS:-60}; TIME_MIN=${TIME_MIN:-2}; BATCH=${BATCH:-8}
   REPLAY_IMAGES=${REPLAY_IMAGES:-0}
 else
-  CORRECT_SEEDS=(101 102 103 104 105); HELDOUT_SEEDS=(201 202 203 204 205 206); CORRECT_SET=correct; HELDOUT_SET=heldout
+  CORRECT_SEEDS=($(seq 101 $((100 + CORRECT_SEQS)))); HELDOUT_SEEDS=(201 202 203 204 205 206); CORRECT_SET=correct; HELDOUT_SET=heldout
   FRAMES=${FRAMES:-12}; OBJECTS=${OBJECTS:-4}; CORRECT_FRAMES=""; HELDOUT_FRAMES=""
   K_PER_SEQ=${K_PER_SEQ:-4}; STEPS=${STEPS:-600}; TIME_MIN=${TIME_MIN:-15}; BATCH=${BATCH:-16}
   REPLAY_IMAGES=${REPLAY_IMAGES:-64}

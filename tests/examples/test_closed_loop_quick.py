@@ -101,7 +101,8 @@ def test_an_unknown_choice_is_refused_before_any_work(tmp_path, var, value, mess
 
 
 @pytest.mark.parametrize("var, value", [("POOL_SIZE", "-1"), ("POOL_SIZE", "two"), ("POOL_SIZE", "1.5"),
-                                        ("TRAIN_SEED", "-1"), ("TRAIN_SEED", "x")])
+                                        ("TRAIN_SEED", "-1"), ("TRAIN_SEED", "x"), ("CORRECT_SEQS", "0"),
+                                        ("CORRECT_SEQS", "100"), ("CORRECT_SEQS", "five")])
 def test_a_setting_that_is_not_a_whole_number_is_refused_before_any_work(tmp_path, var, value):
     base = tmp_path / "base.pt"
     base.write_bytes(b"only checked for existence before the settings")
