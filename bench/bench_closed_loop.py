@@ -1,17 +1,29 @@
-"""The closed loop measured: held-out accuracy vs corrections and vs fine-tune minutes; forgetting on the test split.
+"""The closed loop's curves: held-out accuracy vs corrected instances and vs fine-tune minutes (issue #15).
 
-    python bench/bench_closed_loop.py --data /work/data/loop --replay /work/data/bench \\
-        --test-data /work/data/bench --test-images 200 --out out/bench/closed_loop \\
+    python bench/bench_closed_loop.py --data /work/data/loop_own --replay /work/data/bench \\
+        --second-set /work/data/loop_own/val --test-data /work/data/bench --out out/bench/closed_loop \\
         --json docs/closed_loop.json --plot docs/closed_loop.png
 
-Each variant is one run of ``examples/closed_loop/run.sh`` (the loop's only implementation) with
-its environment (corrections per sequence, fusion of the correction sequences, fine-tune minutes);
-the base model's poses are rendered/run once and shared (run.sh caches them under DATA/poses/).
-Variants run one after the other (one CPU-heavy process at a time).  Then ``lapose eval`` on the
-first ``--test-images`` images of the original test split, base model and each fine-tuned model of
-``--forgetting`` (interleaved: base, model, base, ...  would double the cost; the two are run
-back to back, right after that variant).  Writes everything to ``--json`` and draws ``--plot``:
-left, held-out share within 10°/0.2·d against corrected instances; right, against fine-tune minutes.
+Each point is one or more runs of ``examples/closed_loop/run.sh`` (the loop's only implementation) with the
+shipped recipe (:data:`RECIPE`, docs/closed_loop.md) and the variant's corrections and minutes
+(:data:`VARIANTS`), one run per ``--seeds`` entry (the fine-tune's ``TRAIN_SEED``), in ``OUT/<variant>_s<seed>``.
+A run folder that already holds ``result.json`` is read, not re-run, so a bench resumes, and two processes can
+share the work (``--variants``/``--seeds`` subsets, each pinned with ``--core``; then one more call without
+work left draws the plot).  With ``--core C`` a run is pinned to that CPU with one thread (the measured
+protocol: one core per run, two runs side by side on the 2-core machine).
+
+Scores are per frame (``lapose run --gt-masks --fuse off``: the fine-tuned network is what is measured), share
+within 10°/0.2·d of the true instances, by :mod:`bench.closed_loop_score`:
+
+* the held-out set: run.sh's own (``score_before.json``/``score_after.json``);
+* ``--second-set DIR``: every ``seq*`` sequence in DIR (another held-out set of the same domain, rendered with
+  new seeds), base model once (``OUT/base_second``) and every run's model (``OUT/<run>/second``);
+* ``--test-data``: ``lapose eval`` (fp32, normalised 10° mAP) of the base and of the ``--forgetting`` variants'
+  runs on the original test split.
+
+Prints the report as JSON (``--json`` writes it) and draws ``--plot``: left, the share against corrected
+instances at the longest fine-tune; right, against fine-tune wall time at 20 corrections; one line per
+held-out set, the mean over seeds with each seed's run as a dot.
 """
 from __future__ import annotations
 
@@ -24,89 +36,148 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
 
-#: name -> (corrections per sequence, fusion of the correction sequences, fine-tune minutes)
+from closed_loop_score import score_runs  # noqa: E402  (the scorer beside this script)
+
+#: run.sh's environment of the shipped recipe (docs/closed_loop.md, "The longer weight average confirmed, and
+#: shipped"): 3 parts replay to 1, LR 2e-4, weight average 0.998, the base's depth factors dropped, the proxy's
+#: silhouettes, fused correction sequences, the same objects recurring (two shapes per category).
+RECIPE = {"POOL_SIZE": "2", "REPLAY_MIX": "3", "LR": "2e-4", "CORRECT_FUSE": "on", "STEPS": "100000",
+          "DEPTH_FACTORS": "drop", "EMA": "0.998", "MASKS": "proxy"}
+
+#: variant -> (corrections per sequence, sequences to correct, fine-tune minutes)
 VARIANTS = {
-    "fused_k4_10min": (4, "on", 10.0),
-    "perframe_k4_10min": (4, "off", 10.0),
-    "fused_k1_10min": (1, "on", 10.0),
-    "fused_k4_3min": (4, "on", 3.0),
-    "fused_k4_15min": (4, "on", 15.0),
+    "c5_t15": (1, 5, 15.0),
+    "c20_t5": (4, 5, 5.0),
+    "c20_t10": (4, 5, 10.0),
+    "c20_t15": (4, 5, 15.0),
+    "c52_t15": (4, 13, 15.0),
 }
 
 
-def run_variant(name: str, k: int, fuse: str, minutes: float, args) -> dict:
-    out = Path(args.out) / name
-    result = out / "result.json"
-    if not result.exists():
-        env = {**os.environ, "LOOP_DATA": args.data, "K_PER_SEQ": str(k), "CORRECT_FUSE": fuse,
-               "TIME_MIN": str(minutes), "STEPS": "100000", "REPLAY": args.replay or "",
-               "REPLAY_MIX": str(args.replay_mix)}
+def run_loop(name: str, seed: int, args) -> Path:
+    """OUT/<name>_s<seed>: one run.sh run of the variant (skipped when its result.json exists)."""
+    k, sequences, minutes = VARIANTS[name]
+    out = Path(args.out) / f"{name}_s{seed}"
+    if not (out / "result.json").exists():
+        env = {**os.environ, **RECIPE, "LOOP_DATA": args.data, "REPLAY": args.replay, "K_PER_SEQ": str(k),
+               "CORRECT_SEQS": str(sequences), "TIME_MIN": str(minutes), "TRAIN_SEED": str(seed)}
         start = time.perf_counter()
-        done = subprocess.run(["bash", str(ROOT / "examples/closed_loop/run.sh"), str(out)], env=env, cwd=ROOT,
-                              capture_output=True, text=True)
+        done = subprocess.run([*pinned(args.core, env), "bash", str(ROOT / "examples/closed_loop/run.sh"), str(out)],
+                              env=env, cwd=ROOT, capture_output=True, text=True)
         if done.returncode != 0:
-            raise RuntimeError(f"variant {name} failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
-        print(f"{name}: {done.stdout.strip().splitlines()[-1]} ({time.perf_counter() - start:.0f} s)", flush=True)
-    data = json.loads(result.read_text())
-    notes = [json.loads(line) for line in open(out / "annotations.jsonl")]
-    return {"corrections_per_sequence": k, "correct_fuse": fuse, "time_budget_min": minutes,
-            "corrected_instances": data["corrections"],
-            "labelled_instances": sum(n["reviewed_instances"] for n in notes),
-            "exported_frames": data["samples"], "train": data["train"], "before": data["before"],
-            "after": data["after"], "model": str(out / "train" / "model.pt")}
+            raise RuntimeError(f"{out.name} failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
+        print(f"{out.name}: {done.stdout.strip().splitlines()[-1]} ({time.perf_counter() - start:.0f} s)", flush=True)
+    return out
+
+
+def pinned(core: int | None, env: dict) -> list[str]:
+    """Command prefix pinning a run to one CPU with one thread (``env`` gets the thread settings)."""
+    if core is None:
+        return []
+    env.update(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
+    return ["taskset", "-c", str(core)]
+
+
+def second_set_score(ckpt: str, runs: Path, args) -> dict:
+    """Per-frame score of ``ckpt`` on every sequence of ``--second-set`` (runs cached under ``runs``)."""
+    sequences = sorted(p for p in Path(args.second_set).glob("seq*") if p.is_dir())
+    if not sequences:
+        raise FileNotFoundError(f"--second-set {args.second_set}: no seq* sequence folders in it")
+    scale = ROOT / "models/scale_default.pt"
+    for seq in sequences:
+        if not (runs / seq.name / "poses.jsonl").is_file():
+            env = dict(os.environ)
+            cmd = [str(ROOT / ".venv/bin/lapose"), "run", str(seq), "--ckpt", ckpt, "--gt-masks", "--fuse", "off",
+                   "--no-overlays", "--progress", "none", "--overwrite", "--out", str(runs / seq.name)]
+            if scale.exists():
+                cmd += ["--scale-ckpt", str(scale)]
+            subprocess.run([*pinned(args.core, env), *cmd], env=env, check=True, cwd=ROOT, capture_output=True)
+    return score_runs([(str(runs / seq.name), str(seq)) for seq in sequences])
 
 
 def test_split(ckpt: str, out: Path, args) -> dict:
+    """Normalised mAP of ``ckpt`` on the original test split (fp32; cached in ``out/metrics.json``)."""
     metrics = out / "metrics.json"
     if not metrics.exists():
+        env = dict(os.environ)
         cmd = [str(ROOT / ".venv/bin/lapose"), "eval", "--ckpt", ckpt, "--data", args.test_data, "--split", "test",
-               "--out", str(out), "--frame-size", "640x480", "--limit", str(args.test_images), "--no-baseline",
+               "--out", str(out), "--frame-size", "640x480", "--precision", "fp32", "--no-baseline",
                "--visualise", "0", "--no-progress", "--quiet"]
-        if Path(ROOT / "models/scale_default.pt").exists():
+        if (ROOT / "models/scale_default.pt").exists():
             cmd += ["--scale-ckpt", str(ROOT / "models/scale_default.pt")]
-        subprocess.run(["nice", "-n", "5", *cmd], check=True, cwd=ROOT, capture_output=True)
+        subprocess.run([*pinned(args.core, env), *cmd], env=env, check=True, cwd=ROOT, capture_output=True)
     m = json.loads(metrics.read_text())["norm"]["mAP"]
     return {k: m[k] for k in ("10deg", "IoU25", "IoU50", "10deg5cm", "10cm") if k in m}
 
 
-def _share_and_error(score: dict) -> tuple[float, float]:
-    """Share within 10°/0.2·d in % and its binomial standard error (points)."""
-    p, n = score["within_10deg_0.2d"], max(1, score["true_instances"])
-    return 100 * p, 100 * (p * (1 - p) / n) ** 0.5
+def run_record(out: Path, args) -> dict:
+    """One run's figures: corrections, fine-tune steps and seconds, and its scores."""
+    result = json.loads((out / "result.json").read_text())
+    record = {"folder": str(out), "corrected_instances": result["corrections"],
+              "labelled_instances": result["labelled_instances"], "steps": result["train"].get("steps"),
+              "train_seconds": result["train"]["seconds"], "heldout": result["after"], "heldout_base": result["before"]}
+    if args.second_set:
+        record["second_set"] = second_set_score(str(out / "train" / "model.pt"), out / "second", args)
+    return record
 
 
-def plot(report: dict, path: str) -> None:
+def share(score: dict) -> float:
+    """Share within 10°/0.2·d in %."""
+    return 100.0 * score["within_10deg_0.2d"]
+
+
+def summarise(report: dict) -> dict:
+    """Per variant and held-out set: mean share (%) over the seeds, each seed's share, mean corrections and
+    mean fine-tune minutes; 'base' per set.  Pure: reads only ``report``."""
+    sets = [s for s in ("heldout", "second_set") if s in report["base"]]
+    summary = {"base": {s: share(report["base"][s]) for s in sets}, "variants": {}}
+    for name, runs in report["variants"].items():
+        if not runs:
+            continue
+        row = {"seeds": [r["seed"] for r in runs],
+               "corrected_instances": sum(r["corrected_instances"] for r in runs) / len(runs),
+               "train_minutes": sum(r["train_seconds"] for r in runs) / len(runs) / 60.0}
+        for s in sets:
+            shares = [share(r[s]) for r in runs]
+            row[s] = {"mean": sum(shares) / len(shares), "runs": shares,
+                      "gain_points": sum(shares) / len(shares) - summary["base"][s]}
+        summary["variants"][name] = row
+    return summary
+
+
+def plot(summary: dict, path: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    variants = report["variants"].values()
+    labels = {"heldout": "held-out set (seeds 201-206)", "second_set": "second held-out set"}
+    rows = summary["variants"]
+    longest = max((VARIANTS[n][2] for n in rows), default=15.0)
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
-    base, base_err = _share_and_error(next(iter(variants))["before"])
-    for fuse, marker, label in (("on", "o-", "fused sequences (1 correction = every frame)"),
-                                ("off", "s", "per-frame corrections")):
-        rows = sorted((v["corrected_instances"], *_share_and_error(v["after"]))
-                      for v in variants if v["correct_fuse"] == fuse and v["time_budget_min"] == 10.0)
-        if fuse == "on":
-            rows = [(0, base, base_err)] + rows
-        if rows:
-            left.errorbar([r[0] for r in rows], [r[1] for r in rows], yerr=[r[2] for r in rows], fmt=marker,
-                          capsize=3, label=label)
-    left.set_xlabel("corrected instances (annotator actions)")
-    left.set_ylabel("held-out within 10° / 0.2·d (%, ±1 s.e.)")
-    left.set_title("vs corrections (10-min fine-tune)")
-    left.legend(fontsize=8)
-    rows = [(0.0, base, base_err)] + sorted((v["train"]["seconds"] / 60.0, *_share_and_error(v["after"]))
-                                            for v in variants
-                                            if v["correct_fuse"] == "on" and v["corrections_per_sequence"] == 4)
-    right.errorbar([r[0] for r in rows], [r[1] for r in rows], yerr=[r[2] for r in rows], fmt="o-", capsize=3)
-    right.set_xlabel("fine-tune wall time (min, 2 loaded cores)")
+    for s, colour in (("heldout", "tab:blue"), ("second_set", "tab:orange")):
+        if s not in summary["base"]:
+            continue
+        base = summary["base"][s]
+        by_corrections = sorted((r["corrected_instances"], r[s]) for n, r in rows.items() if VARIANTS[n][2] == longest)
+        by_minutes = sorted((r["train_minutes"], r[s]) for n, r in rows.items()
+                            if VARIANTS[n][:2] == (4, 5))
+        for ax, points in ((left, by_corrections), (right, by_minutes)):
+            xs = [0.0] + [x for x, _ in points]
+            ax.plot(xs, [base] + [p["mean"] for _, p in points], "o-", color=colour, label=labels[s])
+            for x, p in points:
+                ax.plot([x] * len(p["runs"]), p["runs"], ".", color=colour, alpha=0.5)
+            ax.axhline(base + 10.0, color=colour, lw=0.8, ls=":")
+    left.set_xlabel("corrected instances (annotator actions; fused: one counts for all its frames)")
+    left.set_ylabel("per-frame share within 10° / 0.2·d (%)")
+    left.set_title(f"vs corrections ({longest:g}-min fine-tune)")
+    right.set_xlabel("fine-tune wall time (min, one core)")
     right.set_title("vs minutes (20 fused corrections)")
+    left.legend(fontsize=8, title="mean over seeds; dots: runs; dotted: base + 10", title_fontsize=8)
     for ax in (left, right):
         ax.grid(alpha=0.3)
-        ax.set_ylim(0, 40)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -114,33 +185,52 @@ def plot(report: dict, path: str) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="LOOP_DATA of run.sh (sequences, cached base poses)")
-    p.add_argument("--replay", default="", help="original training data root (default: run.sh renders a small set)")
-    p.add_argument("--replay-mix", type=float, default=1.0)
+    p.add_argument("--replay", required=True, help="the original training data root, mixed in as replay")
+    p.add_argument("--second-set", default="", help="folder of seq* sequences: a second held-out set (scored per frame)")
     p.add_argument("--test-data", default="", help="original test split root (lapose eval); empty: skipped")
-    p.add_argument("--test-images", type=int, default=200)
-    p.add_argument("--forgetting", default="fused_k4_10min", help="comma-separated variants evaluated on the test split")
+    p.add_argument("--forgetting", default="c20_t15,c52_t15", help="variants whose runs are evaluated on the test split")
     p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--seeds", default="0,1", help="the fine-tune's TRAIN_SEED of each variant's runs")
+    p.add_argument("--core", type=int, default=None, help="pin every job to this CPU, one thread (default: not pinned)")
     p.add_argument("--out", default="out/bench/closed_loop")
     p.add_argument("--json", default=None)
     p.add_argument("--plot", default=None)
     args = p.parse_args(argv)
-    report = {"data": args.data, "replay": args.replay, "variants": {}, "test_split": {}}
-    for name in args.variants.split(","):
-        report["variants"][name] = run_variant(name, *VARIANTS[name], args)
-        if args.test_data and name in args.forgetting.split(","):   # right after its variant: first figures first
-            if "base" not in report["test_split"]:
-                report["test_split"]["base"] = test_split(str(ROOT / "models/lapose_default.pt"),
-                                                          Path(args.out) / "eval_base", args)
-            report["test_split"][name] = test_split(report["variants"][name]["model"], Path(args.out) / f"eval_{name}",
-                                                    args)
-            report["test_split"]["images"] = args.test_images
-            print(json.dumps({"test_split": report["test_split"]}), flush=True)
+    names = [n for n in args.variants.split(",") if n]
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        p.error(f"--variants: unknown {', '.join(unknown)} (one of {', '.join(VARIANTS)})")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+    except ValueError:
+        p.error(f"--seeds {args.seeds!r}: expected whole numbers separated by commas, e.g. 0,1")
+    for flag, folder in (("--data", args.data), ("--replay", args.replay), ("--second-set", args.second_set),
+                         ("--test-data", args.test_data)):
+        if folder and not Path(folder).is_dir():
+            p.error(f"{flag} {folder}: not a folder")
+    base_ckpt = str(ROOT / "models/lapose_default.pt")
+    report = {"recipe": RECIPE, "data": args.data, "second_set": args.second_set, "base": {}, "variants": {},
+              "test_split": {}}
+    if args.second_set:
+        report["base"]["second_set"] = second_set_score(base_ckpt, Path(args.out) / "base_second", args)
+    for name in names:
+        report["variants"][name] = []
+        for seed in seeds:
+            record = {"seed": seed, **run_record(run_loop(name, seed, args), args)}
+            report["variants"][name].append(record)
+            report["base"].setdefault("heldout", record.pop("heldout_base"))   # the same cached base run each time
+            if args.test_data and name in args.forgetting.split(","):
+                if "base" not in report["test_split"]:
+                    report["test_split"]["base"] = test_split(base_ckpt, Path(args.out) / "eval_base", args)
+                record["test_split"] = test_split(str(Path(record["folder"]) / "train" / "model.pt"),
+                                                  Path(record["folder"]) / "eval_test", args)
+    report["summary"] = summarise(report) if report["base"] else {}
     text = json.dumps(report, indent=1)
     print(text)
     if args.json:
         Path(args.json).write_text(text + "\n")
-    if args.plot:
-        plot(report, args.plot)
+    if args.plot and report["summary"]:
+        plot(report["summary"], args.plot)
     return 0
 
 
