@@ -173,7 +173,7 @@ def plot(summary: dict, path: str) -> None:
     left.set_xlabel("corrected instances (annotator actions; fused: one counts for all its frames)")
     left.set_ylabel("per-frame share within 10° / 0.2·d (%)")
     left.set_title(f"vs corrections ({longest:g}-min fine-tune)")
-    right.set_xlabel("fine-tune wall time (min, one core)")
+    right.set_xlabel("fine-tune wall time (min)")
     right.set_title("vs minutes (20 fused corrections)")
     left.legend(fontsize=8, title="mean over seeds; dots: runs; dotted: base + 10", title_fontsize=8)
     for ax in (left, right):
