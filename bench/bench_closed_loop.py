@@ -22,7 +22,7 @@ within 10°/0.2·d of the true instances, by :mod:`bench.closed_loop_score`:
   runs on the original test split.
 
 Prints the report as JSON (``--json`` writes it) and draws ``--plot``: left, the share against corrected
-instances at the longest fine-tune; right, against fine-tune wall time at 20 corrections; one line per
+instances at the issue's 15-minute budget; right, against fine-tune wall time at 20 corrections; one line per
 held-out set, the mean over seeds with each seed's run as a dot.
 """
 from __future__ import annotations
@@ -53,7 +53,11 @@ VARIANTS = {
     "c20_t10": (4, 5, 10.0),
     "c20_t15": (4, 5, 15.0),
     "c52_t15": (4, 13, 15.0),
+    "c20_t30": (4, 5, 30.0),    # beyond the issue's 15-minute budget: is fine-tune time the limit?
 }
+
+#: fine-tune minutes of the corrections axis (the issue's budget)
+CORRECTIONS_AXIS_MIN = 15.0
 
 
 def run_loop(name: str, seed: int, args) -> Path:
@@ -155,13 +159,13 @@ def plot(summary: dict, path: str) -> None:
 
     labels = {"heldout": "held-out set (seeds 201-206)", "second_set": "second held-out set"}
     rows = summary["variants"]
-    longest = max((VARIANTS[n][2] for n in rows), default=15.0)
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     for s, colour in (("heldout", "tab:blue"), ("second_set", "tab:orange")):
         if s not in summary["base"]:
             continue
         base = summary["base"][s]
-        by_corrections = sorted((r["corrected_instances"], r[s]) for n, r in rows.items() if VARIANTS[n][2] == longest)
+        by_corrections = sorted((r["corrected_instances"], r[s]) for n, r in rows.items()
+                                if VARIANTS[n][2] == CORRECTIONS_AXIS_MIN)
         by_minutes = sorted((r["train_minutes"], r[s]) for n, r in rows.items()
                             if VARIANTS[n][:2] == (4, 5))
         for ax, points in ((left, by_corrections), (right, by_minutes)):
@@ -172,7 +176,8 @@ def plot(summary: dict, path: str) -> None:
             ax.axhline(base + 10.0, color=colour, lw=0.8, ls=":")
     left.set_xlabel("corrected instances (annotator actions; fused: one counts for all its frames)")
     left.set_ylabel("per-frame share within 10° / 0.2·d (%)")
-    left.set_title(f"vs corrections ({longest:g}-min fine-tune)")
+    left.set_title(f"vs corrections ({CORRECTIONS_AXIS_MIN:g}-min fine-tune)")
+    right.axvline(CORRECTIONS_AXIS_MIN, color="grey", lw=0.8, ls="--")   # the issue's budget
     right.set_xlabel("fine-tune wall time (min)")
     right.set_title("vs minutes (20 fused corrections)")
     left.legend(fontsize=8, title="mean over seeds; dots: runs; dotted: base + 10", title_fontsize=8)
