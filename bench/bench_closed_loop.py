@@ -193,7 +193,8 @@ def main(argv=None) -> int:
     p.add_argument("--replay", required=True, help="the original training data root, mixed in as replay")
     p.add_argument("--second-set", default="", help="folder of seq* sequences: a second held-out set (scored per frame)")
     p.add_argument("--test-data", default="", help="original test split root (lapose eval); empty: skipped")
-    p.add_argument("--forgetting", default="c20_t15,c52_t15", help="variants whose runs are evaluated on the test split")
+    p.add_argument("--forgetting", default="c20_t15,c52_t15",
+                   help="variants whose runs are evaluated on the test split (empty: none)")
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--seeds", default="0,1", help="the fine-tune's TRAIN_SEED of each variant's runs")
     p.add_argument("--core", type=int, default=None, help="pin every job to this CPU, one thread (default: not pinned)")
@@ -202,9 +203,12 @@ def main(argv=None) -> int:
     p.add_argument("--plot", default=None)
     args = p.parse_args(argv)
     names = [n for n in args.variants.split(",") if n]
-    unknown = [n for n in names if n not in VARIANTS]
-    if unknown:
-        p.error(f"--variants: unknown {', '.join(unknown)} (one of {', '.join(VARIANTS)})")
+    for flag, given in (("--variants", names), ("--forgetting", [n for n in args.forgetting.split(",") if n])):
+        unknown = [n for n in given if n not in VARIANTS]
+        if unknown:
+            p.error(f"{flag}: unknown {', '.join(unknown)} (one of {', '.join(VARIANTS)})")
+    if args.core is not None and not 0 <= args.core < (os.cpu_count() or 1):
+        p.error(f"--core {args.core}: this machine's CPUs are 0 to {(os.cpu_count() or 1) - 1}")
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s]
     except ValueError:

@@ -41,6 +41,9 @@ def test_the_curves_are_the_means_over_seeds_of_the_runs_it_finds(tmp_path, benc
     (["--variants", "c7_t15"], "--variants: unknown c7_t15"),
     (["--seeds", "0,one"], "--seeds '0,one': expected whole numbers"),
     (["--second-set", "/nonexistent/val"], "--second-set /nonexistent/val: not a folder"),
+    (["--forgetting", "c20_t16"], "--forgetting: unknown c20_t16"),
+    (["--core", "-1"], "--core -1: this machine's CPUs are 0 to"),
+    (["--core", "4096"], "--core 4096: this machine's CPUs are 0 to"),
 ])
 def test_bad_arguments_are_refused_before_any_run(tmp_path, bench_script, capsys, args, message):
     bench = bench_script("bench_closed_loop")
