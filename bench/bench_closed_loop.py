@@ -84,6 +84,13 @@ def pinned(core: int | None, env: dict) -> list[str]:
     return ["taskset", "-c", str(core)]
 
 
+def run_checked(cmd: list[str], env: dict) -> None:
+    """Run one ``lapose`` command; on failure, raise with the command and the end of its output."""
+    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+
+
 def second_set_score(ckpt: str, runs: Path, args) -> dict:
     """Per-frame score of ``ckpt`` on every sequence of ``--second-set`` (runs cached under ``runs``)."""
     sequences = sorted(p for p in Path(args.second_set).glob("seq*") if p.is_dir())
@@ -97,7 +104,7 @@ def second_set_score(ckpt: str, runs: Path, args) -> dict:
                    "--no-overlays", "--progress", "none", "--overwrite", "--out", str(runs / seq.name)]
             if scale.exists():
                 cmd += ["--scale-ckpt", str(scale)]
-            subprocess.run([*pinned(args.core, env), *cmd], env=env, check=True, cwd=ROOT, capture_output=True)
+            run_checked([*pinned(args.core, env), *cmd], env)
     return score_runs([(str(runs / seq.name), str(seq)) for seq in sequences])
 
 
@@ -111,7 +118,7 @@ def test_split(ckpt: str, out: Path, args) -> dict:
                "--visualise", "0", "--no-progress", "--quiet"]
         if (ROOT / "models/scale_default.pt").exists():
             cmd += ["--scale-ckpt", str(ROOT / "models/scale_default.pt")]
-        subprocess.run([*pinned(args.core, env), *cmd], env=env, check=True, cwd=ROOT, capture_output=True)
+        run_checked([*pinned(args.core, env), *cmd], env)
     m = json.loads(metrics.read_text())["norm"]["mAP"]
     return {k: m[k] for k in ("10deg", "IoU25", "IoU50", "10deg5cm", "10cm") if k in m}
 
