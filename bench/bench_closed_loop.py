@@ -68,27 +68,28 @@ def run_loop(name: str, seed: int, args) -> Path:
         env = {**os.environ, **RECIPE, "LOOP_DATA": args.data, "REPLAY": args.replay, "K_PER_SEQ": str(k),
                "CORRECT_SEQS": str(sequences), "TIME_MIN": str(minutes), "TRAIN_SEED": str(seed)}
         start = time.perf_counter()
-        done = subprocess.run([*pinned(args.core, env), "bash", str(ROOT / "examples/closed_loop/run.sh"), str(out)],
-                              env=env, cwd=ROOT, capture_output=True, text=True)
-        if done.returncode != 0:
-            raise RuntimeError(f"{out.name} failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
-        print(f"{out.name}: {done.stdout.strip().splitlines()[-1]} ({time.perf_counter() - start:.0f} s)", flush=True)
+        stdout = run_job(["bash", str(ROOT / "examples/closed_loop/run.sh"), str(out)], env, args.core)
+        print(f"{out.name}: {stdout.strip().splitlines()[-1]} ({time.perf_counter() - start:.0f} s)", flush=True)
     return out
 
 
-def pinned(core: int | None, env: dict) -> list[str]:
-    """Command prefix pinning a run to one CPU with one thread (``env`` gets the thread settings)."""
-    if core is None:
-        return []
-    env.update(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
-    return ["taskset", "-c", str(core)]
-
-
-def run_checked(cmd: list[str], env: dict) -> None:
-    """Run one ``lapose`` command; on failure, raise with the command and the end of its output."""
+def run_job(cmd: list[str], env: dict | None, core: int | None) -> str:
+    """Run one job from the repository root, pinned to CPU ``core`` with one thread when given; its stdout.
+    On failure, raise with the command and the end of its output."""
+    env = dict(os.environ if env is None else env)
+    if core is not None:
+        env.update(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
+        cmd = ["taskset", "-c", str(core), *cmd]
     done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+        raise RuntimeError(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
+    return done.stdout
+
+
+def lapose(*arguments: str) -> list[str]:
+    """The repository's ``lapose`` command with ``arguments``, plus the shipped scale net where there is one."""
+    scale = ROOT / "models/scale_default.pt"
+    return [str(ROOT / ".venv/bin/lapose"), *arguments, *(["--scale-ckpt", str(scale)] if scale.exists() else [])]
 
 
 def second_set_score(ckpt: str, runs: Path, args) -> dict:
@@ -96,15 +97,10 @@ def second_set_score(ckpt: str, runs: Path, args) -> dict:
     sequences = sorted(p for p in Path(args.second_set).glob("seq*") if p.is_dir())
     if not sequences:
         raise FileNotFoundError(f"--second-set {args.second_set}: no seq* sequence folders in it")
-    scale = ROOT / "models/scale_default.pt"
     for seq in sequences:
         if not (runs / seq.name / "poses.jsonl").is_file():
-            env = dict(os.environ)
-            cmd = [str(ROOT / ".venv/bin/lapose"), "run", str(seq), "--ckpt", ckpt, "--gt-masks", "--fuse", "off",
-                   "--no-overlays", "--progress", "none", "--overwrite", "--out", str(runs / seq.name)]
-            if scale.exists():
-                cmd += ["--scale-ckpt", str(scale)]
-            run_checked([*pinned(args.core, env), *cmd], env)
+            run_job(lapose("run", str(seq), "--ckpt", ckpt, "--gt-masks", "--fuse", "off", "--no-overlays",
+                           "--progress", "none", "--overwrite", "--out", str(runs / seq.name)), None, args.core)
     return score_runs([(str(runs / seq.name), str(seq)) for seq in sequences])
 
 
@@ -112,13 +108,9 @@ def test_split(ckpt: str, out: Path, args) -> dict:
     """Normalised mAP of ``ckpt`` on the original test split (fp32; cached in ``out/metrics.json``)."""
     metrics = out / "metrics.json"
     if not metrics.exists():
-        env = dict(os.environ)
-        cmd = [str(ROOT / ".venv/bin/lapose"), "eval", "--ckpt", ckpt, "--data", args.test_data, "--split", "test",
-               "--out", str(out), "--frame-size", "640x480", "--precision", "fp32", "--no-baseline",
-               "--visualise", "0", "--no-progress", "--quiet"]
-        if (ROOT / "models/scale_default.pt").exists():
-            cmd += ["--scale-ckpt", str(ROOT / "models/scale_default.pt")]
-        run_checked([*pinned(args.core, env), *cmd], env)
+        run_job(lapose("eval", "--ckpt", ckpt, "--data", args.test_data, "--split", "test", "--out", str(out),
+                       "--frame-size", "640x480", "--precision", "fp32", "--no-baseline", "--visualise", "0",
+                       "--no-progress", "--quiet"), None, args.core)
     m = json.loads(metrics.read_text())["norm"]["mAP"]
     return {k: m[k] for k in ("10deg", "IoU25", "IoU50", "10deg5cm", "10cm") if k in m}
 
