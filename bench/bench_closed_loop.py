@@ -97,10 +97,16 @@ def second_set_score(ckpt: str, runs: Path, args) -> dict:
     sequences = sorted(p for p in Path(args.second_set).glob("seq*") if p.is_dir())
     if not sequences:
         raise FileNotFoundError(f"--second-set {args.second_set}: no seq* sequence folders in it")
+    return per_frame_score(ckpt, sequences, runs, args.core)
+
+
+def per_frame_score(ckpt: str, sequences: list[Path], runs: Path, core: int | None) -> dict:
+    """Pooled per-frame score of ``ckpt`` on ``sequences`` (``lapose run --gt-masks --fuse off`` into
+    ``runs/<sequence>``; a sequence whose poses are already there is not run again)."""
     for seq in sequences:
         if not (runs / seq.name / "poses.jsonl").is_file():
             run_job(lapose("run", str(seq), "--ckpt", ckpt, "--gt-masks", "--fuse", "off", "--no-overlays",
-                           "--progress", "none", "--overwrite", "--out", str(runs / seq.name)), None, args.core)
+                           "--progress", "none", "--overwrite", "--out", str(runs / seq.name)), None, core)
     return score_runs([(str(runs / seq.name), str(seq)) for seq in sequences])
 
 
