@@ -17,7 +17,8 @@ then scores the base and the fine-tuned model per frame (``lapose run --gt-masks
 * scored on another set of the same objects and look, it is the best case of transfer from a large set of
   perfect corrections to footage that has none.
 
-Writes OUT/labels (a NOCS-layout list of the training sequences' frames, by absolute path: the sequences are
+Writes OUT/request.json (the set, replay, minutes and seed asked for: a later call with another request is
+refused), OUT/labels (a NOCS-layout list of the training sequences' frames, by absolute path: the sequences are
 read, never written), OUT/train (``lapose train``), OUT/runs/<set>/<base|ceiling>/seq* and OUT/result.json,
 and prints the result.  A step already done (model written, sequence run) is not redone, so a call resumes.
 """
@@ -128,6 +129,14 @@ def main(argv=None) -> int:
         p.error(str(exc))
 
     out = Path(args.out)
+    # What OUT's fine-tune was asked for: a call that resumes must ask for the same one.
+    request = {"train_set": str(Path(args.train_set).resolve()), "replay": str(Path(args.replay).resolve()),
+               "minutes": args.minutes, "seed": args.seed}
+    if (out / "request.json").is_file() and json.loads((out / "request.json").read_text()) != request:
+        p.error(f"--out {out}: it holds a run of {(out / 'request.json').read_text().strip()}, not of {json.dumps(request)}; "
+                "use another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "request.json").write_text(json.dumps(request) + "\n")
     frames = write_labels(train_sequences, camera, out / "labels")
     model = out / "train" / "model.pt"
     if not model.is_file():

@@ -67,6 +67,22 @@ def test_a_written_model_is_not_trained_again_and_the_gains_are_ceiling_minus_ba
                                                     "gain_points": 100 * 10 / 288})
 
 
+def test_an_out_folder_of_another_run_is_refused_and_left_as_it_is(tmp_path, bench_script, capsys):
+    bench = bench_script("closed_loop_ceiling")
+    train_set, other = _sequences(tmp_path / "heldout", [201]), _sequences(tmp_path / "val", [301])
+    out = tmp_path / "out"
+    out.mkdir()
+    request = {"train_set": str(other.resolve()), "replay": str((tmp_path / "bench").resolve()), "minutes": 15.0,
+               "seed": 0}
+    (out / "request.json").write_text(json.dumps(request) + "\n")
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["--train-set", str(train_set), "--score-set", str(train_set),
+                    "--replay", str(_replay(tmp_path / "bench")), "--out", str(out)])
+    assert stop.value.code == 2 and "use another --out" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["request.json"]
+    assert json.loads((out / "request.json").read_text()) == request
+
+
 @pytest.mark.parametrize("case, message", [
     ("no_sequences", "--train-set {tmp}/empty: no seq* sequence folders in it"),
     ("no_camera", "--train-set {tmp}/heldout: seq202 has no camera.json"),
