@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from bench_closed_loop import RECIPE, lapose, per_frame_score, run_job, share  # noqa: E402
+from bench_closed_loop import RECIPE, per_frame_score, run_job, share  # noqa: E402
 from lapose.formats import nocs_dataset as nd  # noqa: E402
 
 #: run.sh's full-mode batch and epoch length (``BATCH=16``, ``--samples-per-epoch $((BATCH * 10))``)
