@@ -37,6 +37,9 @@ sys.path.insert(0, str(ROOT))
 from bench_closed_loop import RECIPE, per_frame_score, run_job, share  # noqa: E402
 from lapose.formats import nocs_dataset as nd  # noqa: E402
 
+#: the shipped model every fine-tune starts from, and the base it is scored against
+BASE_CKPT = ROOT / "models/lapose_default.pt"
+
 #: run.sh's full-mode batch and epoch length (``BATCH=16``, ``--samples-per-epoch $((BATCH * 10))``)
 BATCH = 16
 SAMPLES_PER_EPOCH = 10 * BATCH
@@ -86,7 +89,7 @@ def write_labels(sequences: list[Path], camera: dict, out: Path) -> int:
 def train_command(labels: Path, replay: str, out: Path, minutes: float, seed: int) -> list[str]:
     """``lapose train`` of the loop's recipe (run.sh's fine-tune step) on ``labels`` plus the replay."""
     keep = ["--keep-depth-calibration"] if RECIPE["DEPTH_FACTORS"] == "keep" else []
-    return [str(ROOT / ".venv/bin/lapose"), "train", "--preset", "small", "--init", str(ROOT / "models/lapose_default.pt"),
+    return [str(ROOT / ".venv/bin/lapose"), "train", "--preset", "small", "--init", str(BASE_CKPT),
             "--data", str(labels), "--data", replay, "--mix", f"1:{RECIPE['REPLAY_MIX']}", "--lr", RECIPE["LR"],
             "--ema-decay", RECIPE["EMA"], *keep, "--frame-size", "640x480", "--out", str(out),
             "--max-steps", RECIPE["STEPS"], "--time-budget-min", f"{minutes:g}", "--epochs", "100000",
@@ -144,14 +147,13 @@ def main(argv=None) -> int:
                          None, args.core)
         (out / "train.json").write_text(stdout.strip().splitlines()[-1] + "\n")
     train = json.loads((out / "train.json").read_text())
-    base = str(ROOT / "models/lapose_default.pt")
     result = {"recipe": RECIPE, "train_set": args.train_set, "frames": frames, "seed": args.seed,
               "minutes": args.minutes, "steps": train.get("steps"), "train_seconds": train.get("seconds"),
               "score_sets": {}}
     for name, sequences in score_sets.items():
         result["score_sets"][name] = {
             which: per_frame_score(ckpt, sequences, out / "runs" / name / which, args.core)
-            for which, ckpt in (("base", base), ("ceiling", str(model)))}
+            for which, ckpt in (("base", str(BASE_CKPT)), ("ceiling", str(model)))}
     result["gains"] = gains(result)
     text = json.dumps(result, indent=1)
     (out / "result.json").write_text(text + "\n")
