@@ -15,7 +15,10 @@ It simulates a person with the add-on's own operators, in the order a person use
    reviewed ones skipped) and, for each of the first K, moves the selected proxy to the true pose
    from the generator's labels (what a person does with the gizmo) and keys it with "Key
    corrected pose" (``lapose.key_pose``, which marks it corrected);
-4. exports training samples (``lapose.export_training``) of the reviewed instances.
+4. exports training samples (``lapose.export_training``) of the reviewed instances; with
+   ``--unreviewed model`` of every instance instead ("Only reviewed frames" off: the corrections where
+   made, the model's imported poses elsewhere), for self-training on footage nobody reviewed
+   (``--corrections 0``).
 
 The truth is matched to the visited instance by category and 2D box overlap in that frame (the
 run's track ids are not the generator's instance ids).  Prints one JSON line: corrections made,
@@ -92,7 +95,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--zip", required=True, help="the built extension (lapose addon build --out DIR)")
     p.add_argument("--poses", required=True, help="poses.jsonl of `lapose run` on the sequence")
-    p.add_argument("--truth", required=True, help="the generator's poses_gt.jsonl of the same sequence")
+    p.add_argument("--truth", default=None,
+                   help="the generator's poses_gt.jsonl of the same sequence (needed when --corrections > 0)")
     p.add_argument("--corrections", type=int, required=True, help="K: instances to correct, most uncertain first")
     p.add_argument("--samples", required=True, help="training-sample folder (NOCS layout; merged when it exists)")
     p.add_argument("--sequence", default="", help="sample prefix folder (default: the poses file's folder name)")
@@ -101,17 +105,22 @@ def main(argv=None) -> int:
     p.add_argument("--masks", choices=("run", "proxy"), default="proxy",
                    help="object masks of the exported samples: the run's own (masks/ beside --poses) or the proxy "
                         "silhouettes (the export operator's 'Object masks')")
+    p.add_argument("--unreviewed", choices=("skip", "model"), default="skip",
+                   help="instances nobody reviewed: left out of the export (skip) or labelled with the imported "
+                        "poses (model: the export operator's 'Only reviewed frames' off; self-training)")
     p.add_argument("--blend", default=None, help="also save the corrected scene as this .blend")
     args = p.parse_args(argv)
     if args.corrections < 0:
         sys.exit("annotate: error: --corrections must be >= 0")
+    if args.corrections > 0 and not args.truth:
+        sys.exit("annotate: error: --corrections > 0 needs --truth (the poses the scripted person sets)")
     frames = parse_frames(args.frames)
 
     ext = install_from_zip(args.zip)
     bio = ext.blender_io
     assert bpy.ops.import_scene.lapose_poses(filepath=os.path.abspath(args.poses), proxy_shape="MESH") == {"FINISHED"}
     scene = bpy.context.scene
-    truths = truth_by_frame(args.truth)
+    truths = truth_by_frame(args.truth) if args.truth else {}
     cam = bio.lapose_camera(scene)
     corrected, skipped, visits = [], 0, 0
     while len(corrected) < args.corrections and visits <= len(scene.lapose.items):
@@ -137,13 +146,14 @@ def main(argv=None) -> int:
         corrected.append({"frame": int(item.frame), "track": int(item.track_id), "category": item.category,
                           "uncertainty": round(float(item.uncertainty), 6), "rot_error_before_deg": round(err, 2)})
     written = []
-    if corrected:
+    if corrected or args.unreviewed == "model":
         before = set()
         listed = os.path.join(args.samples, "train_list.txt")
         if os.path.exists(listed):
             with open(listed, encoding="utf-8") as fh:
                 before = {line.strip() for line in fh if line.strip()}
-        assert bpy.ops.lapose.export_training(directory=os.path.abspath(args.samples), only_reviewed=True,
+        only_reviewed = args.unreviewed == "skip"
+        assert bpy.ops.lapose.export_training(directory=os.path.abspath(args.samples), only_reviewed=only_reviewed,
                                               partial_frames=True, split="train", masks=args.masks.upper(),
                                               sequence=args.sequence) == {"FINISHED"}
         with open(listed, encoding="utf-8") as fh:

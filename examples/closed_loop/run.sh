@@ -40,6 +40,14 @@
 #               every sequence) or object (each object keeps one look, as a user's own objects do) [scene]
 #   POOL_SIZE   shapes per category the sequences draw from (`lapose data sequence --pool-size`) [0: the whole
 #               test pool, 25 per category]; e.g. 2: the same objects recur across the sequences, as a user's own do
+#   SELF_TRAIN  off or on [off]; on: the fine-tune also learns the base's fused poses of the footage nobody corrected
+#               (self-training): every held-out sequence is posed with `lapose run --fuse on` and exported by the add-on
+#               with "Only reviewed frames" off (annotate.py --corrections 0 --unreviewed model) into OUT/pseudo. The
+#               held-out footage then gives the fine-tune its images but no label of its own; it is still scored by the
+#               network per frame (full run only: --quick's held-out frames are half of the corrected sequence)
+#   SELF_TRAIN_MIX   weight of OUT/pseudo against the corrections' 1 (replay stays REPLAY_MIX) [2]
+#   SELF_TRAIN_EXTRA  further folders of seq* sequences of the same footage to learn from the same way, space-separated
+#               (e.g. a second held-out set, scored apart) []
 #   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
 # Best measured full-run recipe (docs/closed_loop.md): REPLAY_MIX=3 LR=2e-4 TIME_MIN=15 STEPS=100000 DEPTH_FACTORS=drop EMA=0.998
 # (the defaults above are older ones, kept so that the documented earlier runs reproduce).
@@ -71,6 +79,9 @@ POOL_SIZE=${POOL_SIZE:-0}
 MASKS=${MASKS:-proxy}
 OBJECT_LOOKS=${OBJECT_LOOKS:-scene}
 CORRECT_SEQS=${CORRECT_SEQS:-5}
+SELF_TRAIN=${SELF_TRAIN:-off}
+SELF_TRAIN_MIX=${SELF_TRAIN_MIX:-2}
+SELF_TRAIN_EXTRA=${SELF_TRAIN_EXTRA:-}
 if ! [[ "$CORRECT_SEQS" =~ ^[0-9]+$ ]] || [ "$CORRECT_SEQS" -lt 1 ] || [ "$CORRECT_SEQS" -gt 99 ]; then
   # seeds 101.. must stay below the held-out seeds 201-206
   echo "closed loop: error: CORRECT_SEQS=$CORRECT_SEQS is not a whole number from 1 to 99 (e.g. CORRECT_SEQS=13)" >&2; exit 2
@@ -92,6 +103,24 @@ case "$PRECISION" in auto|fp32|bf16) ;; *) echo "closed loop: error: PRECISION=$
 case "$DEPTH_FACTORS" in keep|drop) ;; *) echo "closed loop: error: DEPTH_FACTORS=$DEPTH_FACTORS is not keep or drop" >&2; exit 2;; esac
 case "$MASKS" in run|proxy) ;; *) echo "closed loop: error: MASKS=$MASKS is not run or proxy" >&2; exit 2;; esac
 case "$OBJECT_LOOKS" in scene|object) ;; *) echo "closed loop: error: OBJECT_LOOKS=$OBJECT_LOOKS is not scene or object" >&2; exit 2;; esac
+case "$SELF_TRAIN" in off|on) ;; *) echo "closed loop: error: SELF_TRAIN=$SELF_TRAIN is not off or on" >&2; exit 2;; esac
+if [ "$SELF_TRAIN" = on ] && [ $QUICK = 1 ]; then
+  echo "closed loop: error: SELF_TRAIN=on needs the full run (--quick holds out half of the corrected sequence)" >&2; exit 2
+fi
+if [ -n "$SELF_TRAIN_EXTRA" ] && [ "$SELF_TRAIN" != on ]; then
+  echo "closed loop: error: SELF_TRAIN_EXTRA is set but SELF_TRAIN=$SELF_TRAIN (set SELF_TRAIN=on)" >&2; exit 2
+fi
+EXTRA_NAMES=" "
+for dir in $SELF_TRAIN_EXTRA; do
+  if ! compgen -G "$dir/seq*/frames" > /dev/null; then
+    echo "closed loop: error: SELF_TRAIN_EXTRA: $dir has no seq*/frames (a folder of lapose data sequence outputs)" >&2; exit 2
+  fi
+  name=$(basename "$(realpath "$dir")")   # names the samples and the cached runs: one per folder
+  if [[ "$EXTRA_NAMES" == *" $name "* ]]; then
+    echo "closed loop: error: SELF_TRAIN_EXTRA: two folders are named $name (their samples would collide)" >&2; exit 2
+  fi
+  EXTRA_NAMES="$EXTRA_NAMES$name "
+done
 if [ -e "$OUT/train" ]; then echo "closed loop: error: $OUT already holds a run (train/); use another OUT" >&2; exit 2; fi
 NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
 if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
@@ -99,6 +128,9 @@ if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
 fi
 if ! [[ "$TRAIN_SEED" =~ ^[0-9]+$ ]]; then
   echo "closed loop: error: TRAIN_SEED=$TRAIN_SEED is not a whole number >= 0 (e.g. TRAIN_SEED=1)" >&2; exit 2
+fi
+if ! { [[ "$SELF_TRAIN_MIX" =~ $NUMBER ]] && awk -v w="$SELF_TRAIN_MIX" 'BEGIN { exit !(w > 0) }'; }; then
+  echo "closed loop: error: SELF_TRAIN_MIX=$SELF_TRAIN_MIX is not a number > 0 (e.g. SELF_TRAIN_MIX=2)" >&2; exit 2
 fi
 for var in LR COORD_WEIGHT ANCHOR; do
   if [ -n "${!var}" ] && ! [[ "${!var}" =~ $NUMBER ]]; then
@@ -154,9 +186,38 @@ for s in "${CORRECT_SEEDS[@]}"; do
     | tail -n 1 >> "$OUT/annotations.jsonl"
 done
 
+# Self-training: the base's fused poses of the footage nobody corrected, exported by the add-on as they are.
+if [ "$SELF_TRAIN" = on ]; then
+  log "self-training: exporting the base's fused poses of the held-out footage${SELF_TRAIN_EXTRA:+ and $SELF_TRAIN_EXTRA}"
+  pseudo() {  # pseudo SEQUENCE_DIR RUN_FOLDER NAME
+    if [ ! -f "$2/poses.jsonl" ] || [ ! -d "$2/masks" ]; then
+      nice -n 5 "$LAPOSE" run "$1" --ckpt "$BASE" "${SCALE_ARGS[@]}" --gt-masks --fuse on --no-overlays \
+        --progress none --overwrite --out "$2" > /dev/null
+    fi
+    nice -n 5 "$PYTHON" examples/closed_loop/annotate.py --zip "$ZIP" --poses "$2/poses.jsonl" \
+      --corrections 0 --unreviewed model --samples "$OUT/pseudo" --sequence "$3" --masks "$MASKS" \
+      | tail -n 1 >> "$OUT/pseudo.jsonl"
+  }
+  : > "$OUT/pseudo.jsonl"
+  for s in "${HELDOUT_SEEDS[@]}"; do pseudo "$DATA/$HELDOUT_SET/seq$s" "$BEFORE/$HELDOUT_SET-fuse-on/seq$s" "$HELDOUT_SET-seq$s"; done
+  for dir in $SELF_TRAIN_EXTRA; do
+    name=$(basename "$(realpath "$dir")")
+    for seq in "$dir"/seq*/; do
+      seq=${seq%/}; pseudo "$seq" "$BEFORE/extra-$name-fuse-on/$(basename "$seq")" "$name-$(basename "$seq")"
+    done
+  done
+fi
+
 # How good the exported labels are against the generator's truth (mask overlap, rotation, t/d; model-free).
-"$PYTHON" bench/closed_loop_labels.py --samples "$OUT/samples" --sequences "$DATA/$CORRECT_SET" \
-  --annotations "$OUT/annotations.jsonl" > "$OUT/labels.json"
+# K_PER_SEQ=0 exports no correction: the fine-tune then learns from the self-training labels alone (a control).
+CORRECTION_ARGS=(--data "$OUT/samples")
+if [ ! -f "$OUT/samples/train_list.txt" ]; then
+  if [ "$SELF_TRAIN" != on ]; then echo "closed loop: error: the annotator exported no correction (K_PER_SEQ=$K_PER_SEQ)" >&2; exit 1; fi
+  CORRECTION_ARGS=()
+else
+  "$PYTHON" bench/closed_loop_labels.py --samples "$OUT/samples" --sequences "$DATA/$CORRECT_SET" \
+    --annotations "$OUT/annotations.jsonl" > "$OUT/labels.json"
+fi
 
 # 4. Fine-tune from the base model on the exported samples plus replay of the original training data.
 #    DEPTH_FACTORS=keep carries the base's depth calibration (lapose calibrate-depth) over; drop writes the
@@ -169,15 +230,19 @@ if [ -z "$REPLAY" ] && [ "$REPLAY_IMAGES" -gt 0 ]; then
   nice -n 5 "$LAPOSE" data generate --out "$REPLAY" --images "$REPLAY_IMAGES" --seed 2024 --split train \
     --intrinsics 295.50625,295.083875,161.0125,121.80542,320,240 --quality balanced --workers 1 --no-progress > /dev/null
 fi
-if [ -n "$REPLAY" ]; then REPLAY_ARGS=(--data "$REPLAY" --mix "1:$REPLAY_MIX"); fi
+# --mix: the weights of the --data roots in order (corrections 1, self-training SELF_TRAIN_MIX, replay REPLAY_MIX).
+MIX=(); if [ ${#CORRECTION_ARGS[@]} -gt 0 ]; then MIX+=(1); fi
+PSEUDO_ARGS=(); if [ "$SELF_TRAIN" = on ]; then PSEUDO_ARGS=(--data "$OUT/pseudo"); MIX+=("$SELF_TRAIN_MIX"); fi
+if [ -n "$REPLAY" ]; then REPLAY_ARGS=(--data "$REPLAY"); MIX+=("$REPLAY_MIX"); fi
+if [ ${#MIX[@]} -gt 1 ]; then REPLAY_ARGS+=(--mix "$(IFS=:; echo "${MIX[*]}")"); fi
 TRAIN_ONLY_ARGS=(); for m in $TRAIN_ONLY; do TRAIN_ONLY_ARGS+=(--train-only "$m"); done
 if [ -n "$LR" ]; then TRAIN_ONLY_ARGS+=(--lr "$LR"); fi
 if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"); fi
 if [ -n "$ANCHOR" ]; then TRAIN_ONLY_ARGS+=(--anchor-weight "$ANCHOR"); fi
 if [ -n "$EMA" ]; then TRAIN_ONLY_ARGS+=(--ema-decay "$EMA"); fi
 if [ "$DEPTH_FACTORS" = keep ]; then TRAIN_ONLY_ARGS+=(--keep-depth-calibration); fi
-log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, replay ${REPLAY:-none} (mix 1:$REPLAY_MIX)"
-nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" --data "$OUT/samples" "${REPLAY_ARGS[@]}" \
+log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, on ${CORRECTION_ARGS[1]:+the corrections}${PSEUDO_ARGS[1]:+ + self-training} + replay ${REPLAY:-none} (mix ${MIX[*]})"
+nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" "${CORRECTION_ARGS[@]}" "${PSEUDO_ARGS[@]}" "${REPLAY_ARGS[@]}" \
   "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
   --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --seed "$TRAIN_SEED" --precision "$PRECISION" \
   --no-progress | tail -n 1 > "$OUT/train.json"

@@ -113,3 +113,33 @@ def test_a_setting_that_is_not_a_whole_number_is_refused_before_any_work(tmp_pat
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and f"{var}={value} is not a whole number" in proc.stderr, proc.stderr
     assert not out.exists() and not (tmp_path / "data").exists()
+
+
+def _refused(tmp_path, settings, quick=True):
+    base = tmp_path / "base.pt"
+    base.write_bytes(b"only checked for existence before the settings")
+    out = tmp_path / "loop"
+    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
+           "LOOP_DATA": str(tmp_path / "data"), **settings}
+    args = ["bash", "examples/closed_loop/run.sh", *(["--quick"] if quick else []), str(out)]
+    proc = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert not out.exists() and not (tmp_path / "data").exists()
+    return proc.stderr
+
+
+@pytest.mark.parametrize("settings, quick, message", [
+    ({"SELF_TRAIN": "yes"}, True, "SELF_TRAIN=yes is not off or on"),
+    ({"SELF_TRAIN": "on"}, True, "SELF_TRAIN=on needs the full run"),
+    ({"SELF_TRAIN_MIX": "0"}, False, "SELF_TRAIN_MIX=0 is not a number > 0"),
+    ({"SELF_TRAIN_MIX": "lots"}, False, "SELF_TRAIN_MIX=lots is not a number > 0"),
+    ({"SELF_TRAIN_EXTRA": "{tmp}"}, False, "SELF_TRAIN_EXTRA is set but SELF_TRAIN=off"),
+    ({"SELF_TRAIN": "on", "SELF_TRAIN_EXTRA": "{tmp}/nowhere"}, False, "nowhere has no seq*/frames"),
+    ({"SELF_TRAIN": "on", "SELF_TRAIN_EXTRA": "{tmp}/a/footage {tmp}/b/footage"}, False,
+     "two folders are named footage"),
+])
+def test_a_bad_self_training_setting_is_refused_before_any_work(tmp_path, settings, quick, message):
+    for side in ("a", "b"):
+        (tmp_path / side / "footage" / "seq1" / "frames").mkdir(parents=True)
+    settings = {k: v.replace("{tmp}", str(tmp_path)) for k, v in settings.items()}
+    assert message in _refused(tmp_path, settings, quick)
