@@ -504,6 +504,9 @@ class LAPOSE_OT_finetune(_NeedsImportedPoses, bpy.types.Operator):
     replay_weight: FloatProperty(name="Replay share", default=3.0, min=0.01,
                                  description="Replay samples per correction sample (needs replay data in the "
                                              "preferences; 3: three replay crops for each correction crop)")
+    self_train_weight: FloatProperty(name="Self-training share", default=0.0, min=0.0,
+                                     description="Also learn the poses nobody reviewed, as they stand (the model's, "
+                                                 "fused ones included): samples per correction sample (0: off)")
     threads: IntProperty(name="Threads", default=0, min=0, description="torch CPU threads (0: torch's default)")
     preset: StringProperty(name="Preset", default="small", description="The base checkpoint's model preset")
     proxy_shape: EnumProperty(name="Proxy", items=PROXY_SHAPES, default="MESH")
@@ -521,7 +524,7 @@ class LAPOSE_OT_finetune(_NeedsImportedPoses, bpy.types.Operator):
             self._job = finetune.start_finetune(
                 context.scene, prefs.lapose_command if prefs else "lapose", prefs.base_checkpoint if prefs else "",
                 bpy.path.abspath(prefs.replay_data) if prefs and prefs.replay_data else "", self.replay_weight,
-                self.steps, self.threads, self.preset, self.lr, self.minutes)
+                self.steps, self.threads, self.preset, self.lr, self.minutes, self.self_train_weight)
         except (ValueError, RuntimeError, FileNotFoundError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return False

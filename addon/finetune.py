@@ -3,7 +3,7 @@
 Everything with a model runs in the installed ``lapose`` command (an add-on preference) in
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
-    lapose train --init BASE --data WORK/samples [--data REPLAY --mix 1:R] --out WORK/train --lr LR
+    lapose train --init BASE --data WORK/samples [--data WORK/pseudo] [--data REPLAY] --mix 1[:P][:R] --out WORK/train --lr LR
                  --max-steps N --time-budget-min M --samples-per-epoch 160 --ema-decay 0.998 --frame-size WxH
                  --precision auto
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
@@ -17,7 +17,9 @@ three parts replay to one part corrections, 15 minutes, the weight average with 
 as the model) are the closed loop's best measured recipe (docs/closed_loop.md).  The fine-tuned model
 is written without the base's depth calibration: its factors are per confidence bin, the fine-tune
 moves the confidences, and the held-out footage did better without them on both measured seeds.
-The scene changes only after both commands finished: the re-run poses are merged into the scene's
+With self-training on (a weight P > 0) the scene is also exported with every instance labelled as it
+stands (``WORK/pseudo``: the corrections where made, the model's poses, fused ones included, elsewhere), so
+the fine-tune learns the footage's images nobody reviewed too.  The scene changes only after both commands finished: the re-run poses are merged into the scene's
 current poses with :func:`merge_rerun` (an instance a person verified or corrected is never replaced)
 and re-imported.
 """
@@ -115,6 +117,9 @@ class FineTunePlan:
     #: Replay samples drawn per correction sample (``--mix 1:R``); three to one kept the original test
     #: split's 10° mAP within 1 point in the closed-loop measurements (docs/closed_loop.md).
     replay_weight: float = 3.0
+    #: Self-training samples drawn per correction sample (``--mix 1:P:R``); 0: off.  The samples are
+    #: the scene's every instance as it stands (:attr:`pseudo`), the model's poses where nobody reviewed.
+    self_train_weight: float = 0.0
     #: At most this many steps (batches of ``batch_size``).
     steps: int = 5000
     #: Peak learning rate (``lapose train --lr``); the trainer's 1e-3 is for training from scratch.
@@ -144,6 +149,8 @@ class FineTunePlan:
             raise FineTuneError(f"weight-average decay must be a number >= 0 and < 1 (0: off), got {self.ema_decay}")
         if not (math.isfinite(self.replay_weight) and self.replay_weight > 0):
             raise FineTuneError(f"replay share must be a finite number > 0, got {self.replay_weight}")
+        if not (math.isfinite(self.self_train_weight) and self.self_train_weight >= 0):
+            raise FineTuneError(f"self-training share must be a finite number >= 0 (0: off), got {self.self_train_weight}")
         base = Path(self.base_checkpoint)
         if not base.is_file():
             raise FineTuneError(f"base checkpoint {base} not found: set it in the add-on preferences "
@@ -163,13 +170,25 @@ class FineTunePlan:
         return os.path.join(self.train_out, "model.pt")
 
     @property
+    def pseudo(self) -> str:
+        """The self-training samples' root (written only when :attr:`self_train_weight` > 0)."""
+        return os.path.join(self.work, "pseudo")
+
+    @property
     def rerun_out(self) -> str:
         return os.path.join(self.work, "rerun")
 
     def train_command(self) -> list[str]:
         cmd = [self.lapose, "train", "--preset", self.preset, "--init", self.base_checkpoint, "--data", self.samples]
+        weights = [1.0]
+        if self.self_train_weight:
+            cmd += ["--data", self.pseudo]
+            weights.append(self.self_train_weight)
         if self.replay:
-            cmd += ["--data", self.replay, "--mix", f"1:{self.replay_weight:g}"]
+            cmd += ["--data", self.replay]
+            weights.append(self.replay_weight)
+        if len(weights) > 1:
+            cmd += ["--mix", ":".join(f"{w:g}" for w in weights)]
         # Epochs of 10 batches, as in the measured recipe (examples/closed_loop/run.sh): the trainer re-fits
         # its schedule to --time-budget-min after each epoch, and one epoch of all replay instances
         # (750 batches of 16 with the 4,000-image training split) could outlast the budget on a slow machine.
@@ -373,7 +392,7 @@ def write_camera(path: str, K: np.ndarray, width: int, height: int) -> str:
 # --------------------------------------------------------------------------------------
 def start_finetune(scene, lapose: str, base_checkpoint: str, replay: str = "", replay_weight: float = 3.0,
                    steps: int = 5000, threads: int = 0, preset: str = "small", lr: float = 2e-4,
-                   minutes: float = 15.0) -> FineTuneJob:
+                   minutes: float = 15.0, self_train_weight: float = 0.0) -> FineTuneJob:
     """Check the inputs, export the reviewed instances as training samples into a fresh work
     folder and start the commands; the scene is not changed.  ``FineTuneError``/``ValueError``
     before anything is written when there is nothing to learn from or an input is missing."""
@@ -389,9 +408,11 @@ def start_finetune(scene, lapose: str, base_checkpoint: str, replay: str = "", r
                         camera=str(work / "camera.json"), run_options=tuple(rerun_options(manifest)),
                         replay=os.path.abspath(replay) if replay else "", replay_weight=replay_weight, steps=steps,
                         frame_size=(int(rec["width"]), int(rec["height"])), threads=threads, preset=preset,
-                        lr=lr, minutes=minutes)
+                        lr=lr, minutes=minutes, self_train_weight=self_train_weight)
     os.makedirs(work)
     exporter.export_training(scene, plan.samples, only_reviewed=True, split="train", partial_frames=True)
+    if plan.self_train_weight:
+        exporter.export_training(scene, plan.pseudo, only_reviewed=False, split="train")
     write_camera(plan.camera, np.asarray(rec["K"]), rec["width"], rec["height"])
     job = FineTuneJob(plan)
     job.start()

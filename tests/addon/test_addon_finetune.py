@@ -215,6 +215,42 @@ def test_finetune_operator_end_to_end_keeps_human_poses(lp, tmp_path):
     assert len(bio.proxies(scene)) == 3
 
 
+def test_self_training_exports_every_instance_as_it_stands_and_mixes_it_in(lp, tmp_path):
+    """With a self-training share the fine-tune also gets WORK/pseudo: every instance of every frame, the
+    corrected one at its correction and the rest at the model's poses; the mix is corrections:pseudo:replay."""
+    poses = _run_folder(tmp_path)
+    scene = _import(poses)
+    _correct(scene, 0, 1)
+    before_path = tmp_path / "before.jsonl"
+    assert bpy.ops.lapose.export_poses(filepath=str(before_path)) == {"FINISHED"}
+    before = P.read_poses(before_path)
+    _rerun_file(tmp_path / "rerun_source.jsonl", before)
+    base = tmp_path / "models" / "base.pt"
+    base.parent.mkdir()
+    base.write_bytes(b"shipped model")
+    replay = tmp_path / "replay"
+    replay.mkdir()
+    (replay / "train_list.txt").write_text("train/0000\n")
+    prefs = bpy.context.preferences.addons[lp.__name__].preferences
+    prefs.lapose_command = _fake_lapose(tmp_path, tmp_path / "rerun_source.jsonl")
+    prefs.base_checkpoint = str(base)
+    prefs.replay_data = str(replay)
+    assert bpy.ops.lapose.finetune(steps=5, self_train_weight=2.0) == {"FINISHED"}
+    work = tmp_path / "run" / "finetune" / "001"
+    train = jsonl(work / "calls.jsonl")[0]
+    data = [train[i + 1] for i, a in enumerate(train) if a == "--data"]
+    assert data == [str(work / "samples"), str(work / "pseudo"), str(replay)]
+    assert train[train.index("--mix") + 1] == "1:2:3"
+    assert len(layout.read_list(work / "samples" / "train_list.txt")) == 1          # the corrected frame only
+    pseudo = layout.read_list(work / "pseudo" / "train_list.txt")
+    assert len(pseudo) == len(before)                                                # every frame
+    labelled = sum(len(layout.read_label(f"{work / 'pseudo' / prefix}_label.pkl")["instance_ids"]) for prefix in pseudo)
+    assert labelled == sum(len(f.instances) for f in before)                         # every instance
+    # Off (the default): no pseudo root, no self-training weight in the mix.
+    default = _plan(tmp_path).train_command()
+    assert str(tmp_path / "w" / "pseudo") not in default and default[default.index("--mix") + 1] == "1:3"
+
+
 def test_finetune_refuses_bad_inputs_before_any_work(lp, tmp_path):
     poses = _run_folder(tmp_path)
     scene = _import(poses)
@@ -310,6 +346,8 @@ def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path)
     (dict(minutes=-1.0), "minutes must be a finite number >= 0"),
     (dict(minutes=float("inf")), "minutes must be a finite number >= 0"),
     (dict(replay_weight=0.0), "replay share must be a finite number > 0"),
+    (dict(self_train_weight=-1.0), "self-training share must be a finite number >= 0 \\(0: off\\), got -1.0"),
+    (dict(self_train_weight=float("nan")), "self-training share must be a finite number >= 0"),
 ])
 def test_a_fine_tune_plan_refuses_bad_settings(lp, tmp_path, changes, match):
     with pytest.raises(submodule("finetune").FineTuneError, match=match):
