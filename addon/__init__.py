@@ -501,10 +501,11 @@ class LAPOSE_OT_finetune(_NeedsImportedPoses, bpy.types.Operator):
     steps: IntProperty(name="Max steps", default=5000, min=1, description="At most this many steps (batches of 16 crops)")
     lr: FloatProperty(name="Learning rate", default=2e-4, min=1e-7, precision=6,
                       description="Peak learning rate of the fine-tune")
-    replay_weight: FloatProperty(name="Replay share", default=3.0, min=0.01,
+    replay_weight: FloatProperty(name="Replay share", default=9.0, min=0.01,
                                  description="Replay samples per correction sample (needs replay data in the "
-                                             "preferences; 3: three replay crops for each correction crop)")
-    self_train_weight: FloatProperty(name="Self-training share", default=0.0, min=0.0,
+                                             "preferences; 9 with self-training 2 keeps replay at three quarters; "
+                                             "3 with self-training off)")
+    self_train_weight: FloatProperty(name="Self-training share", default=2.0, min=0.0,
                                      description="Also learn the poses nobody reviewed, as they stand (the model's, "
                                                  "fused ones included): samples per correction sample (0: off)")
     threads: IntProperty(name="Threads", default=0, min=0, description="torch CPU threads (0: torch's default)")

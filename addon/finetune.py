@@ -13,8 +13,9 @@ WORK is a fresh ``finetune/<n>/`` folder beside the imported poses.  The fine-tu
 ``WORK/train/model.pt``, written atomically by the trainer at the end of training: an
 interrupted fine-tune leaves no model file, and the base checkpoint (e.g. the shipped
 ``models/lapose_default.pt``) is only ever read.  The defaults (the whole network, learning rate 2e-4,
-three parts replay to one part corrections, 15 minutes, the weight average with decay 0.998 written
-as the model) are the closed loop's best measured recipe (docs/closed_loop.md).  The fine-tuned model
+self-training on, 15 minutes, the weight average with decay 0.998 written as the model; of every 12
+samples 1 is a correction, 2 are self-training samples and 9 are replay) are the closed loop's best
+measured recipe (docs/closed_loop.md, twenty-second session).  The fine-tuned model
 is written without the base's depth calibration: its factors are per confidence bin, the fine-tune
 moves the confidences, and the held-out footage did better without them on both measured seeds.
 With self-training on (a weight P > 0) the scene is also exported with every instance labelled as it
@@ -114,12 +115,16 @@ class FineTunePlan:
     camera: str
     run_options: tuple[str, ...] = ()
     replay: str = ""
-    #: Replay samples drawn per correction sample (``--mix 1:R``); three to one kept the original test
-    #: split's 10° mAP within 1 point in the closed-loop measurements (docs/closed_loop.md).
-    replay_weight: float = 3.0
+    #: Replay samples drawn per correction sample (``--mix 1:P:R``).  Nine, with the self-training share
+    #: two, keeps replay at three quarters of the samples, as the corrections-only recipe's three to one
+    #: did: at half (1:2:3) the test split's 10° mAP fell 3.8 points (docs/closed_loop.md).  With
+    #: self-training off, 3 is that measured corrections-only recipe.
+    replay_weight: float = 9.0
     #: Self-training samples drawn per correction sample (``--mix 1:P:R``); 0: off.  The samples are
-    #: the scene's every instance as it stands (:attr:`pseudo`), the model's poses where nobody reviewed.
-    self_train_weight: float = 0.0
+    #: the scene's every instance as it stands (:attr:`pseudo`): the model's poses (fused ones
+    #: included) where nobody reviewed.  Two, in the closed loop over twelve sequences, gained +15.7 and
+    #: +10.3 points per frame on two sets of footage nobody corrected, against +8.5 and +0.5 without it.
+    self_train_weight: float = 2.0
     #: At most this many steps (batches of ``batch_size``).
     steps: int = 5000
     #: Peak learning rate (``lapose train --lr``); the trainer's 1e-3 is for training from scratch.
@@ -390,9 +395,9 @@ def write_camera(path: str, K: np.ndarray, width: int, height: int) -> str:
 # --------------------------------------------------------------------------------------
 # In the scene: start (export + commands) and finish (merge + re-import)
 # --------------------------------------------------------------------------------------
-def start_finetune(scene, lapose: str, base_checkpoint: str, replay: str = "", replay_weight: float = 3.0,
+def start_finetune(scene, lapose: str, base_checkpoint: str, replay: str = "", replay_weight: float = 9.0,
                    steps: int = 5000, threads: int = 0, preset: str = "small", lr: float = 2e-4,
-                   minutes: float = 15.0, self_train_weight: float = 0.0) -> FineTuneJob:
+                   minutes: float = 15.0, self_train_weight: float = 2.0) -> FineTuneJob:
     """Check the inputs, export the reviewed instances as training samples into a fresh work
     folder and start the commands; the scene is not changed.  ``FineTuneError``/``ValueError``
     before anything is written when there is nothing to learn from or an input is missing."""

@@ -75,10 +75,16 @@ def report(out: str) -> dict:
     result["corrections"] = sum(n["corrections"] for n in notes)
     result["labelled_instances"] = sum(n["reviewed_instances"] for n in notes)
     result["samples"] = sum(n["new_prefixes"] for n in notes)
+    if (folder / "pseudo.jsonl").is_file():   # SELF_TRAIN=on: the base's poses of the footage nobody corrected
+        pseudo = [json.loads(line) for line in (folder / "pseudo.jsonl").read_text().splitlines() if line.strip()]
+        result["self_training"] = {"sequences": len(pseudo), "frames": sum(n["new_prefixes"] for n in pseudo)}
     (folder / "result.json").write_text(json.dumps(result, indent=1) + "\n")
     train, share = result["train"], {k: 100 * result[k]["within_10deg_0.2d"] for k in ("before", "after")}
     lines = [f"corrections: {result['corrections']} (labelling {result['labelled_instances']} instances in "
              f"{result['samples']} frames); fine-tune: {train['steps']} steps, {train['seconds']} s"]
+    if "self_training" in result:
+        lines.append(f"self-training: the base's fused poses of {result['self_training']['frames']} frames of "
+                     f"{result['self_training']['sequences']} sequences nobody corrected")
     lines += [f"{k}: {share[k]:.1f} % of {result[k]['true_instances']} held-out instances within 10 deg and 0.2 d; "
               f"medians {result[k]['median_rot_deg']:.1f} deg, {result[k]['median_t_cm']:.2f} cm" for k in share]
     lines.append(f"closed loop: before {share['before']:.1f}% after {share['after']:.1f}%")

@@ -49,8 +49,9 @@
 #   SELF_TRAIN_EXTRA  further folders of seq* sequences of the same footage to learn from the same way, space-separated
 #               (e.g. a second held-out set, scored apart) []
 #   FRAMES, OBJECTS, INTRINSICS  of each rendered sequence [12, 4 / 8, 3; real275] (the tests render tiny ones)
-# Best measured full-run recipe (docs/closed_loop.md): REPLAY_MIX=3 LR=2e-4 TIME_MIN=15 STEPS=100000 DEPTH_FACTORS=drop EMA=0.998
-# (the defaults above are older ones, kept so that the documented earlier runs reproduce).
+# Best measured full-run recipe (docs/closed_loop.md, twenty-second session): SELF_TRAIN=on SELF_TRAIN_MIX=2 REPLAY_MIX=9
+# LR=2e-4 TIME_MIN=15 STEPS=100000 DEPTH_FACTORS=drop EMA=0.998 (the corrections alone: the same with SELF_TRAIN=off
+# REPLAY_MIX=3). The defaults above are older ones, kept so that the documented earlier runs reproduce.
 # The last line is `closed loop: before X% after Y%` (share of held-out instances within 10 deg and 0.2 d).
 # OUT/result.json holds every figure; OUT/train/model.pt is the fine-tuned model.
 set -euo pipefail
@@ -116,6 +117,9 @@ for dir in $SELF_TRAIN_EXTRA; do
     echo "closed loop: error: SELF_TRAIN_EXTRA: $dir has no seq*/frames (a folder of lapose data sequence outputs)" >&2; exit 2
   fi
   name=$(basename "$(realpath "$dir")")   # names the samples and the cached runs: one per folder
+  if [ "$name" = "$HELDOUT_SET" ] || [ "$name" = "$CORRECT_SET" ]; then
+    echo "closed loop: error: SELF_TRAIN_EXTRA: $dir is named like the loop's own $name set (its samples would collide)" >&2; exit 2
+  fi
   if [[ "$EXTRA_NAMES" == *" $name "* ]]; then
     echo "closed loop: error: SELF_TRAIN_EXTRA: two folders are named $name (their samples would collide)" >&2; exit 2
   fi
@@ -241,7 +245,9 @@ if [ -n "$COORD_WEIGHT" ]; then TRAIN_ONLY_ARGS+=(--coord-weight "$COORD_WEIGHT"
 if [ -n "$ANCHOR" ]; then TRAIN_ONLY_ARGS+=(--anchor-weight "$ANCHOR"); fi
 if [ -n "$EMA" ]; then TRAIN_ONLY_ARGS+=(--ema-decay "$EMA"); fi
 if [ "$DEPTH_FACTORS" = keep ]; then TRAIN_ONLY_ARGS+=(--keep-depth-calibration); fi
-log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, on ${CORRECTION_ARGS[1]:+the corrections}${PSEUDO_ARGS[1]:+ + self-training} + replay ${REPLAY:-none} (mix ${MIX[*]})"
+ROOTS=(); [ ${#CORRECTION_ARGS[@]} -gt 0 ] && ROOTS+=(corrections); [ "$SELF_TRAIN" = on ] && ROOTS+=(self-training)
+[ -n "$REPLAY" ] && ROOTS+=("replay $REPLAY")
+log "fine-tuning: at most $STEPS steps of $BATCH, at most $TIME_MIN min, on $(IFS=,; echo "${ROOTS[*]}" | sed 's/,/ + /g') (mix $(IFS=:; echo "${MIX[*]}"))"
 nice -n 5 "$LAPOSE" train --preset "$PRESET" --init "$BASE" "${CORRECTION_ARGS[@]}" "${PSEUDO_ARGS[@]}" "${REPLAY_ARGS[@]}" \
   "${TRAIN_ONLY_ARGS[@]}" --frame-size 640x480 --out "$OUT/train" --max-steps "$STEPS" --time-budget-min "$TIME_MIN" --epochs 100000 \
   --samples-per-epoch $((BATCH * 10)) --batch-size "$BATCH" --warmup-steps 20 --workers 1 --seed "$TRAIN_SEED" --precision "$PRECISION" \

@@ -216,7 +216,7 @@ def test_finetune_operator_end_to_end_keeps_human_poses(lp, tmp_path):
 
 
 def test_self_training_exports_every_instance_as_it_stands_and_mixes_it_in(lp, tmp_path):
-    """With a self-training share the fine-tune also gets WORK/pseudo: every instance of every frame, the
+    """With a self-training share (the default 2) the fine-tune also gets WORK/pseudo: every instance of every frame, the
     corrected one at its correction and the rest at the model's poses; the mix is corrections:pseudo:replay."""
     poses = _run_folder(tmp_path)
     scene = _import(poses)
@@ -235,20 +235,20 @@ def test_self_training_exports_every_instance_as_it_stands_and_mixes_it_in(lp, t
     prefs.lapose_command = _fake_lapose(tmp_path, tmp_path / "rerun_source.jsonl")
     prefs.base_checkpoint = str(base)
     prefs.replay_data = str(replay)
-    assert bpy.ops.lapose.finetune(steps=5, self_train_weight=2.0) == {"FINISHED"}
+    assert bpy.ops.lapose.finetune(steps=5) == {"FINISHED"}        # self-training is on by default
     work = tmp_path / "run" / "finetune" / "001"
     train = jsonl(work / "calls.jsonl")[0]
     data = [train[i + 1] for i, a in enumerate(train) if a == "--data"]
     assert data == [str(work / "samples"), str(work / "pseudo"), str(replay)]
-    assert train[train.index("--mix") + 1] == "1:2:3"
+    assert train[train.index("--mix") + 1] == "1:2:9"
     assert len(layout.read_list(work / "samples" / "train_list.txt")) == 1          # the corrected frame only
     pseudo = layout.read_list(work / "pseudo" / "train_list.txt")
     assert len(pseudo) == len(before)                                                # every frame
     labelled = sum(len(layout.read_label(f"{work / 'pseudo' / prefix}_label.pkl")["instance_ids"]) for prefix in pseudo)
     assert labelled == sum(len(f.instances) for f in before)                         # every instance
-    # Off (the default): no pseudo root, no self-training weight in the mix.
-    default = _plan(tmp_path).train_command()
-    assert str(tmp_path / "w" / "pseudo") not in default and default[default.index("--mix") + 1] == "1:3"
+    # Off (share 0): no pseudo root, no self-training weight in the mix.
+    off = _plan(tmp_path, self_train_weight=0.0, replay_weight=3.0).train_command()
+    assert str(tmp_path / "w" / "pseudo") not in off and off[off.index("--mix") + 1] == "1:3"
 
 
 def test_finetune_refuses_bad_inputs_before_any_work(lp, tmp_path):
@@ -291,7 +291,7 @@ def test_an_interrupted_finetune_leaves_the_base_model_and_writes_no_model(lp, t
     lapose = str(Path(sys.executable).with_name("lapose"))
     plan = finetune.FineTunePlan(lapose=lapose, base_checkpoint=str(base), samples=str(FIXTURE), work=str(tmp_path / "w"),
                                  run_input=str(FIXTURE), camera=str(FIXTURE / "camera.json"), steps=5000, batch_size=2,
-                                 preset="tiny", threads=1)
+                                 preset="tiny", threads=1, self_train_weight=0.0)   # no WORK/pseudo exported here
     job = finetune.FineTuneJob(plan)
     job.start()
     log = Path(plan.train_out) / "log.csv"
@@ -324,11 +324,14 @@ def _plan(tmp_path, **changes):
 
 
 def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path):
-    """Whole network, lr 2e-4, replay 3:1, a 15-minute budget, the weight average (decay 0.998), the base's
-    depth factors not carried over (docs/closed_loop.md); minutes=0: steps only; ema_decay=0: last weights."""
+    """Whole network, lr 2e-4, corrections, self-training and replay 1:2:9, a 15-minute budget, the weight average
+    (decay 0.998), the base's depth factors not carried over (docs/closed_loop.md); minutes=0: steps only;
+    ema_decay=0: last weights."""
     cmd = _plan(tmp_path).train_command()
     option = lambda name: cmd[cmd.index(name) + 1]  # noqa: E731
-    assert option("--lr") == "0.0002" and option("--mix") == "1:3" and option("--time-budget-min") == "15"
+    assert option("--lr") == "0.0002" and option("--mix") == "1:2:9" and option("--time-budget-min") == "15"
+    assert [cmd[i + 1] for i, a in enumerate(cmd) if a == "--data"] == [str(tmp_path / "s"), str(tmp_path / "w" / "pseudo"),
+                                                                        str(tmp_path / "replay")]
     assert "--train-only" not in cmd and "--keep-depth-calibration" not in cmd
     assert option("--ema-decay") == "0.998"
     assert option("--samples-per-epoch") == "160"      # epochs of 10 batches: the budget is re-fitted often

@@ -137,9 +137,44 @@ def _refused(tmp_path, settings, quick=True):
     ({"SELF_TRAIN": "on", "SELF_TRAIN_EXTRA": "{tmp}/nowhere"}, False, "nowhere has no seq*/frames"),
     ({"SELF_TRAIN": "on", "SELF_TRAIN_EXTRA": "{tmp}/a/footage {tmp}/b/footage"}, False,
      "two folders are named footage"),
+    ({"SELF_TRAIN": "on", "SELF_TRAIN_EXTRA": "{tmp}/heldout"}, False, "named like the loop's own heldout set"),
 ])
 def test_a_bad_self_training_setting_is_refused_before_any_work(tmp_path, settings, quick, message):
-    for side in ("a", "b"):
-        (tmp_path / side / "footage" / "seq1" / "frames").mkdir(parents=True)
+    for folder in ("a/footage", "b/footage", "heldout"):
+        (tmp_path / folder / "seq1" / "frames").mkdir(parents=True)
     settings = {k: v.replace("{tmp}", str(tmp_path)) for k, v in settings.items()}
     assert message in _refused(tmp_path, settings, quick)
+
+
+def test_self_training_plumbing_with_a_tiny_model(tmp_path):
+    """SELF_TRAIN=on in the full run (tiny renders): every held-out sequence is exported with the base's own
+    fused poses (no truth read) into OUT/pseudo and mixed in; K_PER_SEQ=0 then trains on it and the replay alone."""
+    pytest.importorskip("bpy")
+    from lapose.formats import nocs_dataset as layout
+    from lapose.model.checkpoint import write_random_checkpoint
+
+    base = write_random_checkpoint(tmp_path / "tiny.pt", "tiny")
+    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": base, "PRESET": "tiny",
+           "SCALE": "", "LOOP_DATA": str(tmp_path / "data"), "FRAMES": "2", "OBJECTS": "2", "CORRECT_SEQS": "1",
+           "INTRINSICS": "200,200,96,72,192,144", "K_PER_SEQ": "1", "STEPS": "2", "TIME_MIN": "2", "BATCH": "2",
+           "REPLAY": str(REPO / "tests/data/fixtures/nocs_tiny"), "REPLAY_MIX": "3", "SELF_TRAIN": "on",
+           "SELF_TRAIN_MIX": "2"}
+    runs = {}
+    for name, k in (("loop", "1"), ("control", "0")):
+        out = tmp_path / name
+        proc = subprocess.run(["bash", "examples/closed_loop/run.sh", str(out)], cwd=REPO,
+                              env={**env, "K_PER_SEQ": k}, capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        assert "self-training: the base's fused poses of 12 frames of 6 sequences" in proc.stdout
+        runs[name] = out
+    pseudo = layout.read_list(runs["loop"] / "pseudo" / "train_list.txt")
+    assert sorted({p.split("/")[1] for p in pseudo}) == [f"heldout-seq{s}" for s in range(201, 207)]
+    assert len(pseudo) == 12 and not any("seq101" in p for p in pseudo)      # the held-out frames, nothing else
+    notes = [json.loads(line) for line in (runs["loop"] / "pseudo.jsonl").read_text().splitlines()]
+    assert all(n["corrections"] == 0 for n in notes)
+    config = json.loads((runs["loop"] / "train" / "train_config.json").read_text())
+    sources = lambda c: [(Path(s["root"]).name, s["weight"]) for s in c["sources"]]  # noqa: E731
+    assert sources(config) == [("samples", 1.0), ("pseudo", 2.0), ("nocs_tiny", 3.0)]
+    control = json.loads((runs["control"] / "train" / "train_config.json").read_text())
+    assert sources(control) == [("pseudo", 2.0), ("nocs_tiny", 3.0)]
+    assert not (runs["control"] / "samples").exists()
