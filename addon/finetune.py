@@ -3,8 +3,8 @@
 Everything with a model runs in the installed ``lapose`` command (an add-on preference) in
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
-    lapose train --init BASE --data WORK/samples [--data WORK/pseudo] [--data REPLAY] --mix 1[:P][:R] --out WORK/train --lr LR
-                 --max-steps N --time-budget-min M --samples-per-epoch 160 --ema-decay 0.998 --frame-size WxH
+    lapose train --init BASE --data WORK/samples [--data WORK/pseudo] [--data REPLAY] --mix 1[:P][:R]
+                 --out WORK/train --lr LR --max-steps N --time-budget-min M --samples-per-epoch 160 --ema-decay 0.998 --frame-size WxH
                  --precision auto
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
                (+ the options of the run whose poses were imported: its manifest.json)
@@ -19,10 +19,10 @@ measured recipe (docs/closed_loop.md, twenty-second session).  The fine-tuned mo
 is written without the base's depth calibration: its factors are per confidence bin, the fine-tune
 moves the confidences, and the held-out footage did better without them on both measured seeds.
 With self-training on (a weight P > 0) the scene is also exported with every instance labelled as it
-stands (``WORK/pseudo``: the corrections where made, the model's poses, fused ones included, elsewhere), so
-the fine-tune learns the footage's images nobody reviewed too.  The scene changes only after both commands finished: the re-run poses are merged into the scene's
-current poses with :func:`merge_rerun` (an instance a person verified or corrected is never replaced)
-and re-imported.
+stands (``WORK/pseudo``: the corrections where made, the model's poses, fused ones included, elsewhere),
+so the fine-tune learns the footage nobody reviewed too.  The scene changes only after both commands
+finished: the re-run poses are merged into the scene's current poses with :func:`merge_rerun` (an
+instance a person verified or corrected is never replaced) and re-imported.
 """
 from __future__ import annotations
 
@@ -155,7 +155,8 @@ class FineTunePlan:
         if not (math.isfinite(self.replay_weight) and self.replay_weight > 0):
             raise FineTuneError(f"replay share must be a finite number > 0, got {self.replay_weight}")
         if not (math.isfinite(self.self_train_weight) and self.self_train_weight >= 0):
-            raise FineTuneError(f"self-training share must be a finite number >= 0 (0: off), got {self.self_train_weight}")
+            raise FineTuneError("self-training share must be a finite number >= 0 (0: off), "
+                                f"got {self.self_train_weight}")
         base = Path(self.base_checkpoint)
         if not base.is_file():
             raise FineTuneError(f"base checkpoint {base} not found: set it in the add-on preferences "

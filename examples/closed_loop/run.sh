@@ -130,6 +130,12 @@ NUMBER='^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$'
 if ! [[ "$POOL_SIZE" =~ ^[0-9]+$ ]]; then
   echo "closed loop: error: POOL_SIZE=$POOL_SIZE is not a whole number >= 0 (0: the whole pool; e.g. POOL_SIZE=2)" >&2; exit 2
 fi
+if ! [[ "$K_PER_SEQ" =~ ^[0-9]+$ ]]; then
+  echo "closed loop: error: K_PER_SEQ=$K_PER_SEQ is not a whole number >= 0 (e.g. K_PER_SEQ=4)" >&2; exit 2
+fi
+if [ "$K_PER_SEQ" = 0 ] && [ "$SELF_TRAIN" != on ]; then
+  echo "closed loop: error: K_PER_SEQ=0 leaves the fine-tune nothing to learn from (set K_PER_SEQ >= 1, or SELF_TRAIN=on)" >&2; exit 2
+fi
 if ! [[ "$TRAIN_SEED" =~ ^[0-9]+$ ]]; then
   echo "closed loop: error: TRAIN_SEED=$TRAIN_SEED is not a whole number >= 0 (e.g. TRAIN_SEED=1)" >&2; exit 2
 fi

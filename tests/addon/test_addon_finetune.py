@@ -216,8 +216,9 @@ def test_finetune_operator_end_to_end_keeps_human_poses(lp, tmp_path):
 
 
 def test_self_training_exports_every_instance_as_it_stands_and_mixes_it_in(lp, tmp_path):
-    """With a self-training share (the default 2) the fine-tune also gets WORK/pseudo: every instance of every frame, the
-    corrected one at its correction and the rest at the model's poses; the mix is corrections:pseudo:replay."""
+    """With a self-training share (the default 2) the fine-tune also gets WORK/pseudo: every instance of every
+    frame, the corrected one at its correction and the rest at the model's poses; the mix is
+    corrections:pseudo:replay."""
     poses = _run_folder(tmp_path)
     scene = _import(poses)
     _correct(scene, 0, 1)
@@ -330,8 +331,8 @@ def test_the_default_fine_tune_is_the_closed_loops_measured_recipe(lp, tmp_path)
     cmd = _plan(tmp_path).train_command()
     option = lambda name: cmd[cmd.index(name) + 1]  # noqa: E731
     assert option("--lr") == "0.0002" and option("--mix") == "1:2:9" and option("--time-budget-min") == "15"
-    assert [cmd[i + 1] for i, a in enumerate(cmd) if a == "--data"] == [str(tmp_path / "s"), str(tmp_path / "w" / "pseudo"),
-                                                                        str(tmp_path / "replay")]
+    data = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--data"]
+    assert data == [str(tmp_path / "s"), str(tmp_path / "w" / "pseudo"), str(tmp_path / "replay")]
     assert "--train-only" not in cmd and "--keep-depth-calibration" not in cmd
     assert option("--ema-decay") == "0.998"
     assert option("--samples-per-epoch") == "160"      # epochs of 10 batches: the budget is re-fitted often

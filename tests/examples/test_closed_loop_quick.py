@@ -138,6 +138,8 @@ def _refused(tmp_path, settings, quick=True):
     ({"SELF_TRAIN": "on", "SELF_TRAIN_EXTRA": "{tmp}/a/footage {tmp}/b/footage"}, False,
      "two folders are named footage"),
     ({"SELF_TRAIN": "on", "SELF_TRAIN_EXTRA": "{tmp}/heldout"}, False, "named like the loop's own heldout set"),
+    ({"K_PER_SEQ": "0"}, True, "K_PER_SEQ=0 leaves the fine-tune nothing to learn from"),
+    ({"K_PER_SEQ": "four"}, True, "K_PER_SEQ=four is not a whole number"),
 ])
 def test_a_bad_self_training_setting_is_refused_before_any_work(tmp_path, settings, quick, message):
     for folder in ("a/footage", "b/footage", "heldout"):
