@@ -67,55 +67,8 @@ def test_quick_loop_plumbing_with_a_tiny_model(tmp_path):
     assert labels["all"]["median_mask_iou"] == 1.0 and labels["all"]["mask_iou_under_0.5"] == 0.0
 
 
-@pytest.mark.parametrize("var, value", [("COORD_WEIGHT", "heavy"), ("COORD_WEIGHT", "-1"), ("LR", "1e-3x"),
-                                        ("ANCHOR", "strong")])
-def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var, value):
-    base = tmp_path / "base.pt"
-    base.write_bytes(b"only checked for existence before the settings")
-    out = tmp_path / "loop"
-    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
-           "LOOP_DATA": str(tmp_path / "data"), var: value}
-    proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and f"closed loop: error: {var}={value} is not a number" in proc.stderr, proc.stderr
-    assert not out.exists() and not (tmp_path / "data").exists()
-
-
-@pytest.mark.parametrize("var, value, message", [("PRECISION", "fp16", "PRECISION=fp16 is not one of auto, fp32, bf16"),
-                                                 ("DEPTH_FACTORS", "kept", "DEPTH_FACTORS=kept is not keep or drop"),
-                                                 ("MASKS", "silhouette", "MASKS=silhouette is not run or proxy"),
-                                                 ("OBJECT_LOOKS", "fixed", "OBJECT_LOOKS=fixed is not scene or object"),
-                                                 ("EMA", "1", "EMA=1 is not a number between 0 and 1"),
-                                                 ("EMA", "0", "EMA=0 is not a number between 0 and 1"),
-                                                 ("EMA", "slow", "EMA=slow is not a number between 0 and 1")])
-def test_an_unknown_choice_is_refused_before_any_work(tmp_path, var, value, message):
-    base = tmp_path / "base.pt"
-    base.write_bytes(b"only checked for existence before the settings")
-    out = tmp_path / "loop"
-    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
-           "LOOP_DATA": str(tmp_path / "data"), var: value}
-    proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
-    assert not out.exists() and not (tmp_path / "data").exists()
-
-
-@pytest.mark.parametrize("var, value", [("POOL_SIZE", "-1"), ("POOL_SIZE", "two"), ("POOL_SIZE", "1.5"),
-                                        ("TRAIN_SEED", "-1"), ("TRAIN_SEED", "x"), ("CORRECT_SEQS", "0"),
-                                        ("CORRECT_SEQS", "100"), ("CORRECT_SEQS", "five")])
-def test_a_setting_that_is_not_a_whole_number_is_refused_before_any_work(tmp_path, var, value):
-    base = tmp_path / "base.pt"
-    base.write_bytes(b"only checked for existence before the settings")
-    out = tmp_path / "loop"
-    env = {**os.environ, "LAPOSE": str(BIN / "lapose"), "PYTHON": sys.executable, "BASE": str(base),
-           "LOOP_DATA": str(tmp_path / "data"), var: value}
-    proc = subprocess.run(["bash", "examples/closed_loop/run.sh", "--quick", str(out)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and f"{var}={value} is not a whole number" in proc.stderr, proc.stderr
-    assert not out.exists() and not (tmp_path / "data").exists()
-
-
 def _refused(tmp_path, settings, quick=True):
+    """run.sh with ``settings``: refused (exit 2) before any work, nothing written; returns its stderr."""
     base = tmp_path / "base.pt"
     base.write_bytes(b"only checked for existence before the settings")
     out = tmp_path / "loop"
@@ -126,6 +79,30 @@ def _refused(tmp_path, settings, quick=True):
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert not out.exists() and not (tmp_path / "data").exists()
     return proc.stderr
+
+
+@pytest.mark.parametrize("var, value", [("COORD_WEIGHT", "heavy"), ("COORD_WEIGHT", "-1"), ("LR", "1e-3x"),
+                                        ("ANCHOR", "strong")])
+def test_a_setting_that_is_not_a_number_is_refused_before_any_work(tmp_path, var, value):
+    assert f"closed loop: error: {var}={value} is not a number" in _refused(tmp_path, {var: value})
+
+
+@pytest.mark.parametrize("var, value, message", [("PRECISION", "fp16", "PRECISION=fp16 is not one of auto, fp32, bf16"),
+                                                 ("DEPTH_FACTORS", "kept", "DEPTH_FACTORS=kept is not keep or drop"),
+                                                 ("MASKS", "silhouette", "MASKS=silhouette is not run or proxy"),
+                                                 ("OBJECT_LOOKS", "fixed", "OBJECT_LOOKS=fixed is not scene or object"),
+                                                 ("EMA", "1", "EMA=1 is not a number between 0 and 1"),
+                                                 ("EMA", "0", "EMA=0 is not a number between 0 and 1"),
+                                                 ("EMA", "slow", "EMA=slow is not a number between 0 and 1")])
+def test_an_unknown_choice_is_refused_before_any_work(tmp_path, var, value, message):
+    assert message in _refused(tmp_path, {var: value})
+
+
+@pytest.mark.parametrize("var, value", [("POOL_SIZE", "-1"), ("POOL_SIZE", "two"), ("POOL_SIZE", "1.5"),
+                                        ("TRAIN_SEED", "-1"), ("TRAIN_SEED", "x"), ("CORRECT_SEQS", "0"),
+                                        ("CORRECT_SEQS", "100"), ("CORRECT_SEQS", "five")])
+def test_a_setting_that_is_not_a_whole_number_is_refused_before_any_work(tmp_path, var, value):
+    assert f"{var}={value} is not a whole number" in _refused(tmp_path, {var: value})
 
 
 @pytest.mark.parametrize("settings, quick, message", [
