@@ -111,9 +111,10 @@ def main(argv=None) -> int:
     p.add_argument("--blend", default=None, help="also save the corrected scene as this .blend")
     args = p.parse_args(argv)
     if args.corrections < 0:
-        sys.exit("annotate: error: --corrections must be >= 0")
+        p.error(f"--corrections {args.corrections}: expected a whole number >= 0")
     if args.corrections > 0 and not args.truth:
-        sys.exit("annotate: error: --corrections > 0 needs --truth (the poses the scripted person sets)")
+        p.error(f"--corrections {args.corrections} needs --truth (the generator's poses_gt.jsonl the scripted person "
+                "sets); only --corrections 0 runs without it")
     frames = parse_frames(args.frames)
 
     ext = install_from_zip(args.zip)
