@@ -132,8 +132,10 @@ class TrainConfig:
     #: Re-read every source's list file at the start of each epoch (train while a generator adds images).
     refresh_sources: bool = False
     max_steps: int | None = None
-    #: Wall-clock budget in seconds: the step count is re-fitted to it after every epoch while
-    #: the schedule is still flat, so the cosine anneal ends inside the budget.
+    #: Wall-clock budget in seconds of this process's training loop, a hard cap: the step count is
+    #: re-fitted to it after every epoch (lengthened only while the schedule is still flat, shortened
+    #: whenever the run falls behind, e.g. on a machine that slows down during the anneal), so the
+    #: cosine anneal ends inside it; a run still short of its steps stops after the step that spends it.
     time_budget_s: float | None = None
     progress: bool = True
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -474,9 +476,10 @@ class _Run:
         first, latest, init_losses = {}, {}, {}
         t0, seen = time.perf_counter(), 0
         epoch, start_step = start_epoch, step
+        out_of_time = False
         try:
             for epoch in range(start_epoch, cfg.epochs):
-                if step >= self.total_steps:
+                if step >= self.total_steps or out_of_time:
                     break
                 bar = self._bar(epoch)
                 tick = time.perf_counter()
@@ -518,6 +521,13 @@ class _Run:
                     if bar is not None:
                         bar.update(1)
                         bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()}, refresh=False)
+                    if cfg.time_budget_s is not None and now - t0 >= cfg.time_budget_s and step < self.total_steps:
+                        out_of_time = True
+                        logger.info("time budget: %.0f s spent at step %d of %d (learning-rate factor %.3g); "
+                                    "stopping", now - t0, step, self.total_steps,
+                                    lr_factor(step, self.total_steps, cfg.optim))
+                        self.total_steps = step      # what the checkpoints record as the run's steps
+                        break
                 if bar is not None:
                     bar.close()
                 atomic_torch_save(self.state(epoch + 1, step), last)
@@ -547,12 +557,16 @@ class _Run:
             self.net.train()
 
     def _fit_budget(self, step: int, elapsed: float, start_step: int) -> None:
-        """Re-fit ``total_steps`` to the time budget while the learning rate is still flat."""
+        """Re-fit ``total_steps`` to the time budget at this run's mean pace so far: up or down while the
+        learning rate is still flat, only down once it anneals (the anneal is then compressed to end inside
+        the budget instead of being cut by the hard stop; a run on time keeps its schedule)."""
         budget = self.config.time_budget_s
-        if budget is None or step <= start_step or step >= self.config.optim.anneal_start * self.total_steps:
+        if budget is None or step <= start_step:
             return
         per_step = elapsed / (step - start_step)
         fitted = step + int(max(budget - elapsed, 0.0) / per_step)
+        if step >= self.config.optim.anneal_start * self.total_steps and fitted >= self.total_steps:
+            return
         cap = self.steps_per_epoch * self.config.epochs
         if self.config.max_steps is not None:
             cap = min(cap, int(self.config.max_steps))

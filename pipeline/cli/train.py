@@ -74,7 +74,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="instances per epoch (default: all instances of all sources)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (schedule fits it)")
     p.add_argument("--time-budget-min", type=float, default=None,
-                   help="wall-clock budget in minutes: the step count is fitted to it after each epoch")
+                   help="wall-clock cap in minutes of the training loop: the step count is fitted to it after "
+                        "each epoch, and a run still short of its steps stops when it is spent")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--warmup-steps", type=int, default=100, help="linear warm-up steps (official 100)")
     p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")

@@ -1,6 +1,7 @@
 """Trainer: schedule, gradient centralisation, loss goes down, resume after a kill, --init fine-tuning."""
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -61,6 +62,44 @@ def test_tiny_training_drives_the_loss_down(tmp_path):
     assert ckpt.config.preset == "tiny" and ckpt.extra["steps"] == 20
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["steps"] == 20 and summary["samples_per_second"] > 0
+
+
+def _slowing_clock(fast_calls: int, fast_s: float, slow_s: float):
+    """A stand-in for ``time.perf_counter``: each call advances ``fast_s`` for the first ``fast_calls`` calls,
+    then ``slow_s`` (a machine that slows down partway through a run)."""
+    state = {"t": 0.0, "calls": 0}
+
+    def perf_counter() -> float:
+        state["calls"] += 1
+        state["t"] += fast_s if state["calls"] <= fast_calls else slow_s
+        return state["t"]
+
+    return SimpleNamespace(perf_counter=perf_counter)
+
+
+def test_the_time_budget_is_a_hard_cap_when_the_machine_slows_down(tmp_path, monkeypatch):
+    """The step count is fitted to the budget at the early pace (50 steps of 2 s); once the anneal has begun (from
+    step 36) each clock reading takes ten times longer.  The run must still end inside the budget, plus the step
+    that spends it: a trainer that stops re-fitting at the anneal runs all 50 steps, about 300 s."""
+    monkeypatch.setattr(trainer_mod, "time", _slowing_clock(80, 1.0, 10.0))
+    result = train(_config(tmp_path / "run", epochs=40, time_budget_s=100.0))
+    rows = read_log(tmp_path / "run" / "log.csv")
+    assert len(rows) == result.steps
+    # past the budget only by the readings that find it spent (the epoch's start and the step: 10 s each on this
+    # clock), the checkpoint's re-fit and the final reading
+    assert result.seconds <= 100.0 + 4 * 10.0, result.seconds
+    assert 36 < result.steps < 50, result.steps
+    assert load_checkpoint(tmp_path / "run" / "model.pt").extra["steps"] == result.steps
+
+
+def test_a_run_on_time_keeps_its_fitted_schedule_and_anneals_to_the_end(tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(trainer_mod, "time", _slowing_clock(10 ** 6, 1.0, 1.0))
+    with caplog.at_level("INFO", logger="lapose"):
+        result = train(_config(tmp_path / "run", epochs=40, time_budget_s=61.0))
+    rows = read_log(tmp_path / "run" / "log.csv")
+    assert result.steps == len(rows) < 80 and result.seconds <= 61.0 + 4.0
+    assert "stopping" not in caplog.text                            # it ended by its schedule, not by the cap
+    assert rows[-1]["lr"] < 0.1 * max(r["lr"] for r in rows)       # the anneal ran to its end
 
 
 def _kill_after_first_epoch(monkeypatch):
