@@ -201,7 +201,7 @@ def plot(summary: dict, path: str, recipe: str = "corrections") -> None:
     labels = {"heldout": f"held-out set (seeds 201-206){learnt}", "second_set": f"second held-out set{learnt}",
               "unseen_set": "unseen set (no run learns from it)"}
     rows = summary["variants"]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4.6), sharey=True)
     for s, colour in (("heldout", "tab:blue"), ("second_set", "tab:orange"), ("unseen_set", "tab:green")):
         if s not in summary["base"]:
             continue
@@ -228,10 +228,12 @@ def plot(summary: dict, path: str, recipe: str = "corrections") -> None:
     right.axvline(CORRECTIONS_AXIS_MIN, color="grey", lw=0.8, ls="--")   # the budget
     right.set_xlabel("fine-tune wall time (min)")
     right.set_title("vs minutes (20 fused corrections)", fontsize=10)
-    left.legend(fontsize=8, title="mean over seeds; dots: runs; thin line (x): base; dotted: base + 10", title_fontsize=8)
+    handles, names = left.get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=3, fontsize=8, frameon=False,
+               title="mean over seeds; dots: runs; thin line (x): base; dotted: base + 10", title_fontsize=8)
     for ax in (left, right):
         ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.12, 1, 1))    # room for the legend below the panels
     fig.savefig(path, dpi=110)
 
 
