@@ -11,9 +11,9 @@ the measured recipes (:data:`RECIPES`, docs/closed_loop.md) and the variant's co
 (:data:`VARIANTS`), one run per ``--seeds`` entry (the fine-tune's ``TRAIN_SEED``), in ``OUT/<variant>_s<seed>``.
 A run folder that already holds ``result.json`` is read, not re-run, so a bench resumes, and two processes can
 share the work (``--variants``/``--seeds`` subsets, each pinned with ``--core``; then one more call without
-work left, or with ``--skip-missing``, draws the plot).  With ``--core C`` a run is pinned to that CPU with one thread (the corrections
-recipe's measured protocol: one core per run, two runs side by side on the 2-core machine); without it a run has
-every core (the self-training recipe's protocol: one run at a time).
+work left, or with ``--skip-missing``, draws the plot).  With ``--core C`` a run is pinned to that CPU with one
+thread (the corrections recipe's measured protocol: one core per run, two runs side by side on the 2-core
+machine); without it a run has every core (the self-training recipe's protocol: one run at a time).
 
 ``--recipe corrections`` fine-tunes on the exported corrections and replay (the add-on's recipe until the
 twenty-second session).  ``--recipe self-train`` adds run.sh's ``SELF_TRAIN=on``: every held-out sequence, and
@@ -246,7 +246,8 @@ def main(argv=None) -> int:
                         "also the base's fused poses of the held-out sets, none of their labels) [corrections]")
     p.add_argument("--second-set", default="", help="folder of seq* sequences: a second held-out set (scored per "
                    "frame; with --recipe self-train it is learnt from too, like the held-out set)")
-    p.add_argument("--unseen-set", default="", help="folder of seq* sequences that no run learns from (scored per frame)")
+    p.add_argument("--unseen-set", default="",
+                   help="folder of seq* sequences that no run learns from (scored per frame)")
     p.add_argument("--test-data", default="", help="original test split root (lapose eval); empty: skipped")
     p.add_argument("--forgetting", default="c20_t15,c52_t15",
                    help="variants whose runs are evaluated on the test split (empty: none)")
