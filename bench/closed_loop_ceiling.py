@@ -6,8 +6,8 @@
 
 The closed loop (issue #15, docs/closed_loop.md) fine-tunes on a few corrected instances of some sequences and
 is scored per frame on other sequences.  This bench asks how far any set of labels could take that fine-tune:
-it trains the loop's recipe (:data:`bench_closed_loop.RECIPE`: replay 3:1, LR 2e-4, weight average 0.998, the
-base's depth factors dropped, batch 16, the 15-minute budget) not on exported corrections but on the generator's
+it trains the loop's corrections-only recipe (:data:`bench_closed_loop.CORRECTIONS_RECIPE`: replay 3:1, LR 2e-4,
+weight average 0.998, the base's depth factors dropped, batch 16, the 15-minute budget) not on exported corrections but on the generator's
 own frames (true masks, NOCS maps and poses of every instance) of every ``seq*`` sequence in ``--train-set``,
 then scores the base and the fine-tuned model per frame (``lapose run --gt-masks --fuse off``,
 :mod:`bench.closed_loop_score`) on every ``--score-set``:
@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from bench_closed_loop import RECIPE, per_frame_score, run_job, share  # noqa: E402
+from bench_closed_loop import CORRECTIONS_RECIPE, per_frame_score, run_job, share  # noqa: E402
 from lapose.formats import nocs_dataset as nd  # noqa: E402
 
 #: the shipped model every fine-tune starts from, and the base it is scored against
@@ -88,11 +88,12 @@ def write_labels(sequences: list[Path], camera: dict, out: Path) -> int:
 
 def train_command(labels: Path, replay: str, out: Path, minutes: float, seed: int) -> list[str]:
     """``lapose train`` of the loop's recipe (run.sh's fine-tune step) on ``labels`` plus the replay."""
-    keep = ["--keep-depth-calibration"] if RECIPE["DEPTH_FACTORS"] == "keep" else []
+    keep = ["--keep-depth-calibration"] if CORRECTIONS_RECIPE["DEPTH_FACTORS"] == "keep" else []
     return [str(ROOT / ".venv/bin/lapose"), "train", "--preset", "small", "--init", str(BASE_CKPT),
-            "--data", str(labels), "--data", replay, "--mix", f"1:{RECIPE['REPLAY_MIX']}", "--lr", RECIPE["LR"],
-            "--ema-decay", RECIPE["EMA"], *keep, "--frame-size", "640x480", "--out", str(out),
-            "--max-steps", RECIPE["STEPS"], "--time-budget-min", f"{minutes:g}", "--epochs", "100000",
+            "--data", str(labels), "--data", replay, "--mix", f"1:{CORRECTIONS_RECIPE['REPLAY_MIX']}",
+            "--lr", CORRECTIONS_RECIPE["LR"],
+            "--ema-decay", CORRECTIONS_RECIPE["EMA"], *keep, "--frame-size", "640x480", "--out", str(out),
+            "--max-steps", CORRECTIONS_RECIPE["STEPS"], "--time-budget-min", f"{minutes:g}", "--epochs", "100000",
             "--samples-per-epoch", str(SAMPLES_PER_EPOCH), "--batch-size", str(BATCH), "--warmup-steps", "20",
             "--workers", "1", "--seed", str(seed), "--precision", "auto", "--no-progress"]
 
@@ -147,7 +148,7 @@ def main(argv=None) -> int:
                          None, args.core)
         (out / "train.json").write_text(stdout.strip().splitlines()[-1] + "\n")
     train = json.loads((out / "train.json").read_text())
-    result = {"recipe": RECIPE, "train_set": args.train_set, "frames": frames, "seed": args.seed,
+    result = {"recipe": CORRECTIONS_RECIPE, "train_set": args.train_set, "frames": frames, "seed": args.seed,
               "minutes": args.minutes, "steps": train.get("steps"), "train_seconds": train.get("seconds"),
               "score_sets": {}}
     for name, sequences in score_sets.items():
