@@ -161,6 +161,12 @@ class TrainConfig:
                                                and math.isfinite(self.ema_decay) and 0 < self.ema_decay < 1):
             raise ValueError(f"ema_decay (--ema-decay) must be a number between 0 and 1 (exclusive, e.g. 0.995), "
                              f"got {self.ema_decay!r}")
+        if self.time_budget_s is not None and not (isinstance(self.time_budget_s, (int, float))
+                                                   and math.isfinite(self.time_budget_s) and self.time_budget_s > 0):
+            given = (f"{self.time_budget_s / 60:g} min" if isinstance(self.time_budget_s, (int, float))
+                     else repr(self.time_budget_s))
+            raise ValueError(f"time_budget_s (--time-budget-min) must be a finite time > 0 (e.g. 15 minutes), got "
+                             f"{given}")
         if self.snapshot_every is not None and self.snapshot_every < 1:
             raise ValueError(f"snapshot_every (--snapshot-every) must be >= 1 epoch, got {self.snapshot_every}")
         seen = set()
@@ -533,7 +539,8 @@ class _Run:
                 atomic_torch_save(self.state(epoch + 1, step), last)
                 if self.save_snapshot is not None and cfg.snapshot_every and (epoch + 1) % cfg.snapshot_every == 0:
                     self.save_snapshot(self.out / "snapshots" / f"step_{step:07d}.pt")
-                self._fit_budget(step, time.perf_counter() - t0, start_step)
+                if not out_of_time:
+                    self._fit_budget(step, time.perf_counter() - t0, start_step)
         finally:
             log.close()
         seconds = time.perf_counter() - t0

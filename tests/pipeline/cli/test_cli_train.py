@@ -71,6 +71,9 @@ def test_cli_refuses_an_unknown_precision_before_any_work(tmp_path, capsys, comm
     (["--anchor-weight", "strong"], "--anchor-weight.*invalid float value"),
     (["--ema-decay", "1"], "--ema-decay.*between 0 and 1.*got 1.0"),
     (["--ema-decay", "slow"], "--ema-decay.*invalid float value"),
+    (["--time-budget-min", "0"], "--time-budget-min.*finite time > 0"),
+    (["--time-budget-min", "-5"], "--time-budget-min.*finite time > 0.*got -5 min"),
+    (["--time-budget-min", "nan"], "--time-budget-min.*finite time > 0"),
 ])
 def test_cli_refuses_bad_size_head_and_snapshot_options_before_any_work(tmp_path, capsys, argv, match):
     import re
