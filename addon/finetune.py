@@ -4,8 +4,8 @@ Everything with a model runs in the installed ``lapose`` command (an add-on pref
 subprocesses; Blender only exports, watches and re-imports (no torch here)::
 
     lapose train --init BASE --data WORK/samples [--data WORK/pseudo] [--data REPLAY] --mix 1[:P][:R]
-                 --out WORK/train --lr LR --max-steps N --time-budget-min M --samples-per-epoch 160 --ema-decay 0.998 --frame-size WxH
-                 --precision auto
+                 --out WORK/train --lr LR --max-steps N --time-budget-min M --samples-per-epoch 160
+                 --ema-decay 0.998 --frame-size WxH --precision auto
     lapose run INPUT --ckpt WORK/train/model.pt --out WORK/rerun --camera WORK/camera.json
                (+ the options of the run whose poses were imported: its manifest.json)
 

@@ -7,9 +7,9 @@
 The closed loop (issue #15, docs/closed_loop.md) fine-tunes on a few corrected instances of some sequences and
 is scored per frame on other sequences.  This bench asks how far any set of labels could take that fine-tune:
 it trains the loop's corrections-only recipe (:data:`bench_closed_loop.CORRECTIONS_RECIPE`: replay 3:1, LR 2e-4,
-weight average 0.998, the base's depth factors dropped, batch 16, the 15-minute budget) not on exported corrections but on the generator's
-own frames (true masks, NOCS maps and poses of every instance) of every ``seq*`` sequence in ``--train-set``,
-then scores the base and the fine-tuned model per frame (``lapose run --gt-masks --fuse off``,
+weight average 0.998, the base's depth factors dropped, batch 16, the 15-minute budget) not on exported
+corrections but on the generator's own frames (true masks, NOCS maps and poses of every instance) of every
+``seq*`` sequence in ``--train-set``, then scores the base and the fine-tuned model per frame (``lapose run --gt-masks --fuse off``,
 :mod:`bench.closed_loop_score`) on every ``--score-set``:
 
 * scored on ``--train-set`` itself, it is the most a fine-tune of this length can lift that footage (train on
